@@ -1,0 +1,36 @@
+"""The PD follower: tau = kp (a - q) - kd qd, clipped to the motor limits (the E2E/RMA baseline)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from wbcl_jax.follower.base import FollowerInput
+from wbcl_jax.robot import RobotSpec
+
+
+@dataclasses.dataclass(frozen=True)
+class PDFollower:
+    spec: RobotSpec
+    kp: float = 80.0  # N m/rad, the published training default for this robot
+    kd: float = 2.0  # N m s/rad
+    name: str = "pd"
+
+    def init_state(self):
+        return ()
+
+    def __call__(self, model: mjx.Model, data: mjx.Data, inp: FollowerInput, state):
+        q = data.qpos[np.asarray(self.spec.qpos_adr)]
+        qd = data.qvel[np.asarray(self.spec.dof_adr)]
+        tau = inp.kp * (inp.target - q) - inp.kd * qd
+        lim = jnp.asarray(self.spec.torque_limit, dtype=tau.dtype)
+        return jnp.clip(tau, -lim, lim), state
+
+
+def clip_torques(tau: jax.Array, spec: RobotSpec) -> jax.Array:
+    lim = jnp.asarray(spec.torque_limit, dtype=tau.dtype)
+    return jnp.clip(tau, -lim, lim)
