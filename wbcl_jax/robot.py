@@ -43,7 +43,7 @@ def load_model(scene: str = "flat") -> mujoco.MjModel:
         raise RobotModelError(f"could not load MJCF {path}: {e}") from e
 
 
-def _numeric(model: mujoco.MjModel, name: str) -> np.ndarray | None:
+def numeric(model: mujoco.MjModel, name: str) -> np.ndarray | None:
     i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, name)
     if i < 0:
         return None
@@ -107,9 +107,9 @@ def robot_spec(model: mujoco.MjModel) -> RobotSpec:
                 act[idx[0]] = a
     if (act < 0).any():
         raise RobotModelError(f"joints without a motor: {[JOINT_NAMES[i] for i in np.nonzero(act < 0)[0]]}")
-    vel = _numeric(model, "joint_velocity_limit")
-    pose = _numeric(model, "default_joint_pose")
-    radius = _numeric(model, "foot_radius")
+    vel = numeric(model, "joint_velocity_limit")
+    pose = numeric(model, "default_joint_pose")
+    radius = numeric(model, "foot_radius")
     torque = np.abs(model.actuator_ctrlrange[act]).min(axis=1)
     return RobotSpec(
         joint_names=JOINT_NAMES,

@@ -1,0 +1,96 @@
+"""Environment configuration: frozen dataclasses, validated at construction."""
+
+from __future__ import annotations
+
+import dataclasses
+
+# Table II of the paper: (weight, in units of the policy period dt). The reward is sum_i w_i dt r_i.
+PAPER_REWARD_WEIGHTS = {
+    "tracking_lin_vel": 5.5,
+    "tracking_ang_vel": 3.5,
+    "joint_motion": 0.001,
+    "energy": 0.0008,
+    "lin_vel_z": 5.0,
+    "action_rate": 0.001,
+    "action_jerk": 0.0002,
+}
+# Terms the reward curriculum scales (penalties start small, reach the paper's weights).
+PENALTY_TERMS = ("joint_motion", "energy", "lin_vel_z", "action_rate", "action_jerk")
+
+
+@dataclasses.dataclass(frozen=True)
+class CommandConfig:
+    # Ranges grow from `start` to `max` as the command curriculum progresses (info['cmd_progress'] 0 -> 1).
+    lin_x_start: float = 1.0
+    lin_y_start: float = 0.3
+    yaw_start: float = 1.0
+    lin_x_max: float = 2.3  # the paper's top speeds
+    lin_y_max: float = 0.6
+    yaw_max: float = 2.6
+    resample_s: float = 10.0
+    # Zero commands for this share of episodes, so standing still is learned too.
+    still_fraction: float = 0.05
+    # If set, every episode uses this command (vx, vy, yaw rate): evaluation.
+    fixed: tuple[float, float, float] | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomizationConfig:
+    enabled: bool = True
+    friction: tuple[float, float] = (0.3, 1.25)
+    added_mass: tuple[float, float] = (-3.0, 5.0)  # kg on the trunk
+    com_offset: float = 0.04  # m, uniform in a cube on the trunk CoM
+    gain_scale: tuple[float, float] = (0.9, 1.1)  # per joint, on the follower's kp and kd
+    push_interval_s: float = 15.0
+    push_velocity: float = 1.0  # m/s, added to the base's xy velocity
+    init_joint_noise: float = 0.1  # rad
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyConfig:
+    """Hazard definitions of the paper's Table IV."""
+
+    slip_distance: float = 0.04  # m of stance-foot travel
+    torque: float = 20.0  # N m
+    limit_margin: float = 0.01  # rad from a mechanical limit counts as reaching it
+    contact_distance: float = 0.005  # m: a foot closer than this to the terrain is in contact
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    scene: str = "flat"
+    ctrl_dt: float = 0.02  # 50 Hz policy
+    episode_length: int = 1000  # policy steps (20 s)
+    action_scale: float = 0.5
+    history_length: int = 32  # k, the TCNs' past observations
+    max_tilt: float = 1.0  # rad between the trunk's z and the world's z before termination
+    reward_weights: dict = dataclasses.field(default_factory=lambda: dict(PAPER_REWARD_WEIGHTS))
+    tracking_sigma: float = 0.25  # g(x) = exp(-|x|^2 / sigma)
+    commands: CommandConfig = CommandConfig()
+    randomization: RandomizationConfig = RandomizationConfig()
+    safety: SafetyConfig = SafetyConfig()
+    terrain_curriculum: bool = True  # used on the terrain_grid scene
+    max_init_level: int = 3
+    spawn_height: float = 0.19  # m above the terrain; the default pose stands at ~0.175
+
+    def __post_init__(self):
+        unknown = set(self.reward_weights) - set(PAPER_REWARD_WEIGHTS)
+        if unknown:
+            raise ValueError(f"reward_weights: unknown terms {sorted(unknown)}; known {sorted(PAPER_REWARD_WEIGHTS)}")
+        if self.ctrl_dt <= 0 or self.episode_length <= 0 or self.history_length < 1:
+            raise ValueError("ctrl_dt, episode_length and history_length must be positive")
+        lo, hi = self.randomization.friction
+        if not 0 < lo <= hi:
+            raise ValueError(f"randomization.friction must satisfy 0 < lo <= hi, got {self.randomization.friction}")
+
+
+def replace(cfg, **changes):
+    """dataclasses.replace that also accepts nested dicts for sub-configs."""
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    out = {}
+    for k, v in changes.items():
+        if k not in fields:
+            raise ValueError(f"{type(cfg).__name__}: unknown field {k!r}; known {sorted(fields)}")
+        cur = getattr(cfg, k)
+        out[k] = replace(cur, **v) if dataclasses.is_dataclass(cur) and isinstance(v, dict) else v
+    return dataclasses.replace(cfg, **out)
