@@ -319,7 +319,7 @@ class HexapodEnv(Env):
             "episode_done": done.astype(jnp.float32),
         })
         obs = self._observations(data, info, contact, history)
-        metrics = {k: jnp.where(finite, v, 0.0) for k, v in terms.items()}
+        metrics = dict(terms)
         metrics.update(counts)
         metrics.update({
             "max_slip": jnp.max(slip), "max_torque": jnp.max(tau_abs_max),
@@ -328,6 +328,8 @@ class HexapodEnv(Env):
             "lin_vel_error": jnp.linalg.norm(cmd[:2] - v_body[:2]),
             "follower_fallback": fallback,
         })
+        metrics = {k: jnp.where(finite, v, 0.0) for k, v in metrics.items()}
+        metrics["nonfinite"] = (~finite).astype(jnp.float32)
         new = State(data, obs, reward, done.astype(jnp.float32), metrics, info)
         if not self.auto_reset:
             return new

@@ -1,0 +1,40 @@
+# Set-up is part of every target: a fresh clone needs only `make train` or `make test`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+CONFIG ?= experiments/cpu_small.json
+PYTEST_ARGS ?=
+
+.PHONY: install test test-fast train eval bench notebooks clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+
+train: $(STAMP)
+	$(BIN)/python -m wbcl_jax.train --config $(CONFIG)
+
+eval: $(STAMP)
+	$(BIN)/python -m wbcl_jax.eval --experiment all
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_env.py --quick
+	$(BIN)/python benchmarks/bench_hqp.py --quick
+	$(BIN)/python benchmarks/bench_follower.py --quick
+
+notebooks: $(STAMP)
+	$(BIN)/python -m pytest tests/test_notebooks.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,287 @@
+"""The MJX hexapod environment: spaces, standing, sim-to-sim agreement, resets, rewards, hazards."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from conftest import N_ENVS
+from wbcl_jax import robot
+from wbcl_jax.envs import EST_SIZE, OBS_SIZE, PRIV_SIZE, EnvConfig, HexapodEnv, rewards, safety, terrain
+from wbcl_jax.envs.config import SafetyConfig, replace
+
+
+def test_spaces_have_the_papers_sizes(flat_env, flat_fns):
+    n = 18
+    assert OBS_SIZE == 10 + 3 * n and PRIV_SIZE == 40 + 2 * n and EST_SIZE == 4 + 6
+    reset, _ = flat_fns
+    s = reset(jax.random.split(jax.random.PRNGKey(0), N_ENVS))
+    assert s.obs["state"].shape == (N_ENVS, 64)
+    assert s.obs["privileged"].shape == (N_ENVS, 76)
+    assert s.obs["estimator_target"].shape == (N_ENVS, 10)
+    assert s.obs["history"].shape == (N_ENVS, flat_env.cfg.history_length + 1, 64)
+    assert flat_env.action_size == 18
+    assert flat_env.observation_size["critic"] == (150,)
+    # o_t layout: unit quaternion first, then gyro, command, q - q0, qd, last action
+    np.testing.assert_allclose(jnp.linalg.norm(s.obs["state"][:, :4], axis=-1), 1.0, atol=1e-5)
+
+
+def test_reset_is_deterministic_for_a_seed(flat_fns):
+    reset, _ = flat_fns
+    keys = jax.random.split(jax.random.PRNGKey(3), N_ENVS)
+    a, b = reset(keys), reset(keys)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    c = reset(jax.random.split(jax.random.PRNGKey(4), N_ENVS))
+    assert not np.allclose(a.info["command"], c.info["command"])
+
+
+def test_pd_follower_stands_for_2s(flat_fns):
+    """Zero action = default pose; the trunk stays within 2 cm of its standing height."""
+    reset, step = flat_fns
+    s = reset(jax.random.split(jax.random.PRNGKey(1), N_ENVS))
+    qpos, done, energy = [], [], []
+    for _ in range(100):  # 100 policy steps = 2 s; a Python loop reuses the compiled step
+        s = step(s, jnp.zeros((N_ENVS, 18)))
+        qpos.append(s.pipeline_state.qpos)
+        done.append(s.done)
+        energy.append(s.metrics["energy"])
+    qpos, metrics = np.stack(qpos), {"energy": np.stack(energy)}
+    z = np.asarray(qpos[:, :, 2])
+    stand = 0.175  # default pose: feet 0.1588 m below the trunk origin, radius 0.02
+    assert not np.any(np.asarray(done))
+    assert np.all(np.abs(z[25:] - stand) < 0.02), z[:, 0]
+    assert np.all(np.abs(np.asarray(qpos[-1, :, :2])) < 0.05)  # no drift
+    assert np.all(np.isfinite(np.asarray(metrics["energy"])))
+
+
+def test_mjx_matches_mujoco_c_on_the_same_controls():
+    """Sim-to-sim: MJX and MuJoCo's C engine agree on a standing-and-swaying trajectory."""
+    m = robot.load_model("flat")
+    spec = robot.robot_spec(m)
+    d = mujoco.MjData(m)
+    d.qpos[2] = 0.18
+    d.qpos[3] = 1.0
+    d.qpos[7:] = spec.default_pose
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(0)
+    offsets = 0.1 * rng.standard_normal(18)
+    ctrls, qs = [], []
+    for t in range(60):
+        target = spec.default_pose + offsets * np.sin(t * 0.05)
+        ctrl = np.clip(80 * (target - d.qpos[7:]) - 2 * d.qvel[6:], -33.5, 33.5)
+        d.ctrl[:] = ctrl
+        mujoco.mj_step(m, d)
+        ctrls.append(ctrl.copy())
+        qs.append(d.qpos.copy())
+    mx = mjx.put_model(m)
+    dx = mjx.make_data(mx).replace(qpos=jnp.asarray(qs[0] * 0 + np.r_[0, 0, 0.18, 1, 0, 0, 0, spec.default_pose]))
+
+    @jax.jit
+    def run(dx, ctrls):
+        def body(dx, c):
+            dx = mjx.step(mx, dx.replace(ctrl=c))
+            return dx, dx.qpos
+        return jax.lax.scan(body, mjx.forward(mx, dx), ctrls)[1]
+
+    qj = np.asarray(run(dx, jnp.asarray(np.array(ctrls), jnp.float32)))
+    qc = np.array(qs)
+    np.testing.assert_allclose(qj[:, :3], qc[:, :3], atol=3e-3)  # base position [m]
+    np.testing.assert_allclose(qj[:, 7:], qc[:, 7:], atol=2e-2)  # joints [rad]
+
+
+def test_nan_in_one_env_resets_that_env_only(flat_fns):
+    reset, step = flat_fns
+    s = reset(jax.random.split(jax.random.PRNGKey(2), N_ENVS))
+    a = jnp.zeros((N_ENVS, 18))
+    s = step(s, a)
+    clean = step(s, a)
+    poisoned = s.replace(pipeline_state=s.pipeline_state.replace(
+        qvel=s.pipeline_state.qvel.at[0, 8].set(jnp.nan)))
+    out = step(poisoned, a)
+    assert float(out.done[0]) == 1.0 and float(out.metrics["nonfinite"][0]) == 1.0
+    assert int(out.info["step"][0]) == 0  # env 0 was reset in place
+    for leaf in jax.tree_util.tree_leaves(out):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf))), "NaN leaked into the batch"
+    # env 1 is exactly what it would have been without the NaN next to it
+    np.testing.assert_array_equal(np.asarray(out.pipeline_state.qpos[1]), np.asarray(clean.pipeline_state.qpos[1]))
+    assert float(out.done[1]) == 0.0 and int(out.info["step"][1]) == 2
+
+
+def test_randomisation_is_resampled_per_episode():
+    cfg = EnvConfig(scene="flat", history_length=2)
+    env = HexapodEnv(cfg)
+    info_a = env._sample_episode(jax.random.PRNGKey(0), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    info_b = env._sample_episode(jax.random.PRNGKey(1), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    assert float(info_a["friction"]) != float(info_b["friction"])
+    lo, hi = cfg.randomization.friction
+    for info in (info_a, info_b):
+        assert lo <= float(info["friction"]) <= hi
+        assert np.all(np.abs(np.asarray(info["com_offset"])) <= cfg.randomization.com_offset)
+    # the episode's model carries the sampled friction and trunk mass
+    mxa = env._model(info_a)
+    np.testing.assert_allclose(np.asarray(mxa.pair_friction[:, 0]), float(info_a["friction"]), rtol=1e-6)
+    np.testing.assert_allclose(float(mxa.body_mass[env.spec.trunk_body_id]),
+                               15.8991 + float(info_a["added_mass"]), rtol=1e-5)
+
+
+def test_commands_respect_the_curriculum_range():
+    env = HexapodEnv(EnvConfig(scene="flat", history_length=2))
+    c = env.cfg.commands
+    keys = jax.random.split(jax.random.PRNGKey(0), 256)
+    lo = jax.vmap(lambda k: env._sample_command(k, 0.0))(keys)
+    hi = jax.vmap(lambda k: env._sample_command(k, 1.0))(keys)
+    assert float(jnp.max(jnp.abs(lo[:, 0]))) <= c.lin_x_start
+    assert float(jnp.max(jnp.abs(hi[:, 0]))) > c.lin_x_start  # the range grew
+    assert float(jnp.max(jnp.abs(hi[:, 0]))) <= c.lin_x_max and float(jnp.max(jnp.abs(hi[:, 2]))) <= c.yaw_max
+
+
+# ---------------------------------------------------------------- rewards on known states
+def _terms(**kw):
+    base = dict(cmd=jnp.array([0.5, 0.0, 0.2]), v_body=jnp.array([0.5, 0.0, 0.0]), w_body=jnp.array([0.0, 0.0, 0.2]),
+                qdd=jnp.zeros(18), qd=jnp.zeros(18), tau=jnp.zeros(18),
+                actions=(jnp.zeros(18),) * 4, sigma=0.25)
+    base.update(kw)
+    return rewards.reward_terms(**base)
+
+
+def test_tracking_terms():
+    t = _terms()
+    assert float(t["tracking_lin_vel"]) == pytest.approx(1.0)
+    assert float(t["tracking_ang_vel"]) == pytest.approx(1.0)
+    t = _terms(v_body=jnp.array([0.0, 0.0, 0.0]), w_body=jnp.array([0.0, 0.0, 0.7]))
+    assert float(t["tracking_lin_vel"]) == pytest.approx(np.exp(-0.25 / 0.25))
+    assert float(t["tracking_ang_vel"]) == pytest.approx(np.exp(-0.25 / 0.25))
+
+
+def test_penalty_terms():
+    t = _terms(qdd=jnp.full(18, 2.0), qd=jnp.full(18, 1.0), tau=jnp.full(18, 3.0),
+               v_body=jnp.array([0.5, 0.0, 0.3]))
+    assert float(t["joint_motion"]) == pytest.approx(-(18 * 4 + 18 * 1))
+    assert float(t["energy"]) == pytest.approx(-18 * 9)
+    assert float(t["lin_vel_z"]) == pytest.approx(-0.09)
+    a = [jnp.full(18, v) for v in (1.0, 0.0, 0.0, 0.0)]
+    t = _terms(actions=tuple(a))
+    assert float(t["action_rate"]) == pytest.approx(-18.0)
+    assert float(t["action_jerk"]) == pytest.approx(-18.0)  # a0 - 3a1 + 3a2 - a3 = 1
+    a = [jnp.full(18, v) for v in (3.0, 2.0, 1.0, 0.0)]  # constant rate: zero jerk
+    assert float(_terms(actions=tuple(a))["action_jerk"]) == pytest.approx(0.0)
+
+
+def test_total_reward_uses_the_papers_weights_and_penalty_curriculum():
+    terms = {"tracking_lin_vel": jnp.array(1.0), "energy": jnp.array(-100.0)}
+    w = {"tracking_lin_vel": 5.5, "energy": 0.0008}
+    full = rewards.total_reward(terms, w, 0.02, 1.0, ("energy",))
+    assert float(full) == pytest.approx(5.5 * 0.02 - 0.0008 * 0.02 * 100)
+    none = rewards.total_reward(terms, w, 0.02, 0.0, ("energy",))
+    assert float(none) == pytest.approx(5.5 * 0.02)
+
+
+# ---------------------------------------------------------------- hazards on synthetic trajectories
+def _run_hazards(foot_x, contact, cfg=SafetyConfig()):
+    h = safety.init_hazards(jnp.zeros((6, 2)), jnp.zeros(6, bool))
+    total = {"hazard_slip": 0.0, "hazard_torque": 0.0, "hazard_collision": 0.0}
+    for x, c in zip(foot_x, contact):
+        xy = jnp.zeros((6, 2)).at[0, 0].set(x)
+        con = jnp.zeros(6, bool).at[0].set(c)
+        h, counts, _ = safety.update_hazards(h, foot_xy=xy, contact=con, tau_abs_max=jnp.zeros(18),
+                                             q=jnp.zeros(18), joint_range=jnp.tile(jnp.array([-1.0, 1.0]), (18, 1)),
+                                             cfg=cfg)
+        total = {k: total[k] + float(v) for k, v in counts.items()}
+    return total
+
+
+def test_a_stance_foot_sliding_5cm_is_one_slip_hazard():
+    xs = np.linspace(0.0, 0.05, 11)
+    assert _run_hazards(xs, [True] * 11)["hazard_slip"] == 1.0
+
+
+def test_a_stance_foot_sliding_3cm_is_none():
+    xs = np.linspace(0.0, 0.03, 11)
+    assert _run_hazards(xs, [True] * 11)["hazard_slip"] == 0.0
+
+
+def test_swing_motion_is_not_slip_and_each_stance_counts_again():
+    # 10 cm of swing (no contact), then two stance phases that each slide 5 cm
+    xs = list(np.linspace(0, 0.1, 5)) + list(0.1 + np.linspace(0, 0.05, 6)) + [0.2] + list(0.2 + np.linspace(0, 0.05, 6))
+    cs = [False] * 5 + [True] * 6 + [False] + [True] * 6
+    assert _run_hazards(xs, cs)["hazard_slip"] == 2.0
+
+
+def test_torque_and_limit_hazards_count_rising_edges():
+    h = safety.init_hazards(jnp.zeros((6, 2)), jnp.zeros(6, bool))
+    rng = jnp.tile(jnp.array([-1.0, 1.0]), (18, 1))
+    counts_seq = []
+    for tau, q in [(25.0, 0.0), (25.0, 0.0), (5.0, 0.995), (25.0, 0.995)]:
+        h, c, _ = safety.update_hazards(h, foot_xy=jnp.zeros((6, 2)), contact=jnp.zeros(6, bool),
+                                        tau_abs_max=jnp.zeros(18).at[3].set(tau), q=jnp.zeros(18).at[5].set(q),
+                                        joint_range=rng, cfg=SafetyConfig())
+        counts_seq.append((float(c["hazard_torque"]), float(c["hazard_collision"])))
+    assert counts_seq == [(1.0, 0.0), (0.0, 0.0), (0.0, 1.0), (1.0, 0.0)]
+
+
+# ---------------------------------------------------------------- terrain
+def test_heightfield_height_matches_mujoco_raycast():
+    m = robot.load_model("stairs")
+    s = robot.robot_spec(m)
+    info = terrain.terrain_info(m, s.terrain_geom_id)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-2.5, 8.5, 40), rng.uniform(-1.8, 1.8, 40)]
+    ours = np.asarray(terrain.height(info, jnp.asarray(m.hfield_data), jnp.asarray(pts, jnp.float32)))
+    geomid = np.zeros(1, np.int32)
+    for p, z in zip(pts, ours):
+        dist = mujoco.mj_ray(m, d, np.array([p[0], p[1], 3.0]), np.array([0, 0, -1.0]), None, 1, -1, geomid)
+        # bilinear vs MuJoCo's triangles differ only on a step's edge cell (2 cm wide)
+        assert abs((3.0 - dist) - z) < 0.125, (p, z, 3.0 - dist)
+    exact = []
+    for p, z in zip(pts, ours):
+        dist = mujoco.mj_ray(m, d, np.array([p[0], p[1], 3.0]), np.array([0, 0, -1.0]), None, 1, -1, geomid)
+        exact.append(abs((3.0 - dist) - z) < 1e-3)
+    assert np.mean(exact) > 0.8
+    assert np.max(ours) == pytest.approx(8 * 0.12, abs=1e-3)  # eight 12 cm steps
+
+
+def test_plane_height_is_zero_and_scan_has_35_points():
+    m = robot.load_model("flat")
+    info = terrain.terrain_info(m, robot.robot_spec(m).terrain_geom_id)
+    h = terrain.scan(info, jnp.zeros(1), jnp.array([0.0, 0.0, 0.2]), jnp.array(0.3))
+    assert h.shape == (35,)
+    np.testing.assert_allclose(h, 0.2, atol=1e-6)
+
+
+def test_terrain_curriculum_promotes_and_demotes():
+    env = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2))
+    assert env.use_curriculum and env.terrain.grid_levels == 10
+
+    class D:  # only qpos is read
+        def __init__(self, xy):
+            self.qpos = jnp.array([xy[0], xy[1], 0.2])
+
+    def nxt(level, walked, cmd=0.5, steps=1000):
+        info = {"terrain_level": jnp.array(level), "spawn_xy": jnp.zeros(2), "step": jnp.array(steps),
+                "command": jnp.array([cmd, 0.0, 0.0]), "rng": jax.random.PRNGKey(0)}
+        return int(env._next_level(info, D((walked, 0.0))))
+
+    assert nxt(3, 3.5) == 4  # past half a 6 m tile
+    assert nxt(3, 1.0) == 2  # under half of 0.5 m/s x 20 s
+    assert nxt(3, 4.0, cmd=0.5) == 4
+    assert nxt(0, 0.0) == 0  # never below the first level
+    assert 0 <= nxt(9, 5.0) <= 9  # solving the top level sends the robot to a random level
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="unknown terms"):
+        EnvConfig(reward_weights={"speed": 1.0})
+    with pytest.raises(ValueError, match="friction"):
+        replace(EnvConfig(), randomization={"friction": (-0.1, 0.5)})
+    with pytest.raises(ValueError, match="unknown field"):
+        replace(EnvConfig(), colour="red")
+    with pytest.raises(ValueError, match="multiple"):
+        HexapodEnv(EnvConfig(ctrl_dt=0.0123))
