@@ -43,6 +43,9 @@ METRIC_KEYS = (
 )
 
 
+FOOTPRINT = np.stack(np.meshgrid(np.linspace(-0.45, 0.45, 5), np.linspace(-0.45, 0.45, 5)), -1).reshape(-1, 2)
+
+
 def _quat_to_mat(q):
     w, x, y, z = q
     return jnp.array([
@@ -161,7 +164,10 @@ class HexapodEnv(Env):
             level = ttype = jnp.zeros((), jnp.int32)
         return self._reset(k_ep, level, ttype, jnp.zeros(()), jnp.ones(()))
 
-    def _reset(self, rng, level, ttype, cmd_progress, penalty_scale) -> State:
+    def _reset(self, rng, level, ttype, cmd_progress, penalty_scale, data: mjx.Data | None = None) -> State:
+        """A new episode. With ``data`` (the auto-reset path) its arrays are reused and only the state
+        variables are overwritten: every derived quantity is recomputed by the next ``mjx.step``, and the
+        follower refreshes what it reads, so the per-step reset costs no ``mjx.forward``."""
         k_ep, k_cmd, k_yaw, k_q, k_next = jax.random.split(rng, 5)
         info = self._sample_episode(k_ep, level, ttype)
         mx = self._model(info)
@@ -170,16 +176,22 @@ class HexapodEnv(Env):
             yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
         else:
             spawn_xy, yaw = jnp.zeros(2), jnp.zeros(())
-        ground = terrain.height(self.terrain, mx.hfield_data, spawn_xy)
+        # Highest terrain under the robot's footprint, so no foot starts inside a slope or a step.
+        ground = jnp.max(terrain.height(self.terrain, mx.hfield_data, spawn_xy + jnp.asarray(FOOTPRINT, jnp.float32)))
         noise = self.cfg.randomization.init_joint_noise if self.cfg.randomization.enabled else 0.0
         qj = self._default_pose + jax.random.uniform(k_q, (18,), minval=-noise, maxval=noise)
         lo, hi = self.spec.joint_range[:, 0], self.spec.joint_range[:, 1]
         qj = jnp.clip(qj, lo, hi)
         qpos = jnp.concatenate([spawn_xy, (ground + self.cfg.spawn_height)[None], _yaw_quat(yaw), qj])
-        data = mjx.make_data(mx).replace(qpos=qpos, qvel=jnp.zeros(self.mx.nv))
-        data = mjx.forward(mx, data)
+        zeros_v = jnp.zeros(self.mx.nv)
+        if data is None:
+            data = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos, qvel=zeros_v))
+        else:
+            data = data.replace(qpos=qpos, qvel=zeros_v, qacc=zeros_v, qacc_warmstart=zeros_v,
+                                ctrl=jnp.zeros_like(data.ctrl), time=jnp.zeros_like(data.time))
         cmd = self._sample_command(k_cmd, cmd_progress)
-        contact = self._contacts(data)
+        # The robot spawns spawn_height - 0.175 m above the terrain: no foot touches it yet.
+        contact = jnp.zeros(6, bool)
         info.update({
             "rng": k_next,
             "step": jnp.zeros((), jnp.int32),
@@ -191,7 +203,8 @@ class HexapodEnv(Env):
             "last_tau": jnp.zeros(18),
             "spawn_xy": spawn_xy,
             "follower_state": self.follower.init_state(),
-            "hazards": safety.init_hazards(data.site_xpos[self.spec.foot_site_ids, :2], contact),
+            "hazards": safety.init_hazards(jnp.zeros((6, 2)), contact),
+            "contact": contact,
             "truncation": jnp.zeros(()),
             "episode_done": jnp.zeros(()),
         })
@@ -253,7 +266,7 @@ class HexapodEnv(Env):
             data0 = data0.replace(qvel=qvel)
 
         target = self._default_pose + self.cfg.action_scale * action
-        contact0 = self._contacts(data0)
+        contact0 = info["contact"]  # from the last substep's collision pass (5 ms old)
         inp = FollowerInput(target=target, kp=info["kp"], kd=info["kd"], contact=contact0.astype(jnp.float32),
                             friction=info["friction"])
 
@@ -315,7 +328,7 @@ class HexapodEnv(Env):
             "rng": rng, "step": step_i, "command": cmd,
             "last_actions": jnp.stack([action, last[0], last[1]]),
             "last_qvel": data.qvel, "last_tau": tau, "follower_state": fstate, "hazards": hazards,
-            "truncation": truncated.astype(jnp.float32), "history": history,
+            "truncation": truncated.astype(jnp.float32), "history": history, "contact": contact,
             "episode_done": done.astype(jnp.float32),
         })
         obs = self._observations(data, info, contact, history)
@@ -352,7 +365,8 @@ class HexapodEnv(Env):
     def _auto_reset(self, state: State, rng, terminated) -> State:
         info = state.info
         level = self._next_level(info, state.pipeline_state)
-        fresh = self._reset(rng, level, info["terrain_type"], info["cmd_progress"], info["penalty_scale"])
+        fresh = self._reset(rng, level, info["terrain_type"], info["cmd_progress"], info["penalty_scale"],
+                            data=state.pipeline_state)
         done = state.done > 0
 
         def pick(a, b):
