@@ -1,0 +1,206 @@
+"""One level of the cascade: a bounded primal active-set method in ``jax.lax``.
+
+Level problem (v eliminated, higher levels held):
+
+    minimise  1/2 |A x - b|^2 + 1/2 |max(0, D x - f)|^2
+    s.t.      x - x_start in null(E)      (higher equalities, residuals held; projector N)
+              G x <= h                    (higher inequalities relaxed by their frozen slacks)
+
+The objective is a convex, C^1, piecewise quadratic: the level's own inequality rows are a
+squared hinge, so they need no slack variables and no working set. Each iteration takes a
+(semismooth) Newton step on the current piece, restricted to the working set of hard rows,
+followed by an exact line search over the hinge breakpoints and a ratio test over the hard
+rows. x stays feasible for the hard rows and the objective never increases, so stopping at
+the iteration bound still returns the best iterate found. Each step is a proximal
+(Levenberg-Marquardt) step: ``eps/2 |p|^2`` with ``eps`` tiny and relative to the level's scale
+makes every sub-problem strictly convex without biasing the optimum (the proximal centre moves
+with x); the minimum-norm level at the end of the cascade decides the directions no level sees.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .linalg import eqp_step
+
+STATUS_OK = 0
+STATUS_MAX_ITER = 1
+STATUS_NUMERICAL = 2
+
+
+class LevelParams(NamedTuple):
+    max_iter: int
+    tol: float        # stationarity: predicted decrease <= tol^2 (1 + initial objective)
+    reg: float        # proximal weight relative to the level's scale
+    dep_tol: float    # a hard row blocks only if G_i p > dep_tol |p| (keeps the working set independent)
+    lam_tol: float    # multipliers above -lam_tol (1 + |g|) count as non-negative
+
+
+def _objective(A, b, D, f, x):
+    r = A @ x - b
+    s = jnp.maximum(D @ x - f, 0.0)
+    return 0.5 * (r @ r + s @ s)
+
+
+def _line_search(a0, c0, s, q, t_max):
+    """Exact minimiser over [0, t_max] of phi(t) = phi(0) + t a0 + t^2 c0 / 2 + hinge changes, where
+    phi'(t) = a0 + t c0 + sum q_i (max(0, s_i + t q_i) - max(0, s_i)). phi' is continuous, piecewise
+    linear and non-decreasing, so the root lies in the one breakpoint interval where phi' changes
+    sign; all breakpoints are tested at once (m x m)."""
+    dtype = s.dtype
+    inf = jnp.asarray(jnp.inf, dtype)
+    qnz = q != 0
+    bp = jnp.where(qnz, -s / jnp.where(qnz, q, 1.0), inf)
+    bp = jnp.where((bp > 0) & (bp < t_max), bp, inf)
+    fin = jnp.isfinite(bp)
+    bp_f = jnp.where(fin, bp, 0.0)
+    s0 = jnp.maximum(s, 0.0)
+
+    def dphi(t):
+        return a0 + t * c0 + jnp.sum(q * (jnp.maximum(s + t * q, 0.0) - s0))
+
+    d_at = a0 + bp_f * c0 + jnp.sum(q[None, :] * (jnp.maximum(s[None, :] + bp_f[:, None] * q[None, :], 0.0) - s0[None, :]), axis=1)
+    t_lo = jnp.max(jnp.where(fin & (d_at <= 0), bp, 0.0), initial=0.0)
+    t_hi = jnp.minimum(jnp.min(jnp.where(fin & (d_at > 0), bp, inf), initial=inf), t_max)
+    # No breakpoint lies strictly inside (t_lo, t_hi): the hinge pattern there is read at any
+    # interior point, and phi' is affine on the interval.
+    t_mid = jnp.where(jnp.isfinite(t_hi), 0.5 * (t_lo + t_hi), t_lo + 1.0)
+    on = (s + t_mid * q) > 0
+    slope = c0 + jnp.sum(jnp.where(on, q * q, 0.0))
+    t = t_lo - dphi(t_lo) / jnp.maximum(slope, jnp.finfo(dtype).tiny)
+    return jnp.clip(t, t_lo, t_hi)
+
+
+def _lambda_max(H, steps=8):
+    """Largest eigenvalue of a PSD matrix to a factor ~1.1, by power iteration (a few matvecs)."""
+    v = jnp.ones(H.shape[0], H.dtype) / jnp.sqrt(H.shape[0])
+    def body(_, v):
+        w = H @ v
+        return w / jnp.maximum(jnp.linalg.norm(w), jnp.finfo(H.dtype).tiny)
+    v = jax.lax.fori_loop(0, steps, body, v)
+    # The Frobenius norm bounds lambda_max from above; the power estimate from below.
+    return jnp.maximum(v @ (H @ v), jnp.sqrt(jnp.sum(H * H)) / jnp.sqrt(H.shape[0]))
+
+
+class LevelState(NamedTuple):
+    x: jnp.ndarray
+    slots: jnp.ndarray      # (ns,) int32, hard-row index per working-set slot, -1 when empty
+    it: jnp.ndarray
+    done: jnp.ndarray
+    status: jnp.ndarray
+    stall: jnp.ndarray
+
+
+def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=None):
+    """Solve one level from the feasible point ``x``.
+
+    ``N``: projector onto null(E) of the held equalities. ``G`` (m, nx) unit-norm hard rows,
+    ``h`` their bounds, ``hmask`` which are hard at this level. ``slots``: initial working set
+    (independent hard rows tight at ``x``). ``A, b, D, f``: this level, masked rows zeroed.
+    ``warm``: optional ``(slots0, soft0)``: a guessed working set and hinge pattern, tried once as
+    a jump and kept only if it is feasible, well posed and does not increase the objective.
+    Returns ``(x, slots, iterations, status)``.
+    """
+    dtype = x.dtype
+    nx = x.shape[0]
+    eye = jnp.eye(nx, dtype=dtype)
+    # Scale-relative tolerances: eps against the largest eigenvalue of the level's Gauss-Newton
+    # Hessian (the rounding of P H P grows with it), and the residual scale rho for the rounding
+    # floor of the objective.
+    HA = A.T @ A
+    lmax = _lambda_max(HA + D.T @ D)
+    eps = params.reg * jnp.where(lmax > 0, lmax, 1.0)
+    phi0 = _objective(A, b, D, f, x)
+    u = jnp.finfo(dtype).eps
+    nA, nD, nb, nf = (jnp.sqrt(jnp.sum(M * M)) for M in (A, D, b, f))
+
+    def rounding(x, phi):
+        # Rounding of phi = |r|^2/2: r is computed to ~u (|A||x| + |b|), so phi to ~u rho |r|.
+        xn = jnp.linalg.norm(x)
+        rho = (nA + nD) * xn + nb + nf
+        return 0.1 * u * rho * (jnp.sqrt(2.0 * phi) + u * rho)
+
+    def newton(x, slots, soft):
+        occ = (slots >= 0).astype(dtype)
+        C = G[jnp.maximum(slots, 0)]
+        r = A @ x - b
+        s = D @ x - f
+        g = A.T @ r + D.T @ jnp.where(soft, s, 0.0)
+        Ds = D * soft[:, None].astype(dtype)
+        H = HA + Ds.T @ Ds + eps * eye
+        dh = h[jnp.maximum(slots, 0)] - C @ x
+        return (g, H) + eqp_step(H, g, N, C, occ, dh, eps)
+
+    def in_working_set(slots):
+        return jnp.zeros(G.shape[0], bool).at[jnp.maximum(slots, 0)].max(slots >= 0)
+
+    if warm is not None:
+        # One jump to the guessed solution; the iteration below then starts from it.
+        slots0, soft0 = warm
+        _, _, p, _, piv, _ = newton(x, slots0, soft0)
+        xj = x + p
+        inW = in_working_set(slots0)
+        viol = jnp.max(jnp.where(hmask & ~inW, G @ xj - h, -jnp.inf), initial=-jnp.inf)
+        ok = (
+            jnp.all(jnp.isfinite(p))
+            & (viol <= params.dep_tol * (1.0 + jnp.linalg.norm(p)))
+            & (piv > params.dep_tol)
+            & (_objective(A, b, D, f, xj) <= phi0)
+        )
+        x = jnp.where(ok, xj, x)
+        slots = jnp.where(ok, slots0, slots)
+
+    def cond(st):
+        return (~st.done) & (st.it < params.max_iter)
+
+    def body(st):
+        x, slots = st.x, st.slots
+        soft = (D @ x - f) > 0
+        g, H, p, lam, _, gp = newton(x, slots, soft)
+        occ = slots >= 0
+        # The projected gradient, not g, against p: g's large component along the held rows would
+        # otherwise swamp the directional derivative with rounding.
+        dec = -(gp @ p)
+        phi = 0.5 * (jnp.sum((A @ x - b) ** 2) + jnp.sum(jnp.maximum(D @ x - f, 0.0) ** 2))
+        finite = jnp.all(jnp.isfinite(p)) & jnp.all(jnp.isfinite(jnp.where(occ, lam, 0.0)))
+        # Stationary: the predicted decrease is below tol^2 of the objective or at the rounding
+        # floor, or the last unblocked step could not decrease the objective any more.
+        floor = rounding(x, phi)
+        stationary = (dec <= params.tol ** 2 * phi + u * floor) | st.stall
+        lam_m = jnp.where(occ, lam, jnp.inf)
+        j_drop = jnp.argmin(lam_m)
+        drop = stationary & (lam_m[j_drop] < -params.lam_tol * (1.0 + jnp.linalg.norm(g)))
+
+        # Ratio test over hard rows outside the working set.
+        pn = jnp.linalg.norm(p)
+        Gp = G @ p
+        cand = hmask & ~in_working_set(slots) & (Gp > params.dep_tol * pn)
+        t_row = jnp.where(cand, jnp.maximum(h - G @ x, 0.0) / jnp.where(cand, Gp, 1.0), jnp.inf)
+        j_blk = jnp.argmin(t_row)
+        t_blk = t_row[j_blk]
+        Ap = A @ p
+        t = _line_search(-dec, Ap @ Ap + eps * (p @ p), D @ x - f, D @ p, t_blk)
+        blocked = jnp.isfinite(t_blk) & (t >= t_blk)
+        free = slots < 0
+        j_free = jnp.argmax(free)
+        step = ~stationary & finite
+
+        x_new = jnp.where(step, x + t * p, x)
+        phi_new = 0.5 * (jnp.sum((A @ x_new - b) ** 2) + jnp.sum(jnp.maximum(D @ x_new - f, 0.0) ** 2))
+        stall = step & ~blocked & (phi - phi_new <= floor)
+        slots_add = jnp.where(blocked & free[j_free], slots.at[j_free].set(j_blk.astype(slots.dtype)), slots)
+        slots_drop = slots.at[j_drop].set(-1)
+        slots_new = jnp.where(drop, slots_drop, jnp.where(step, slots_add, slots))
+        full = step & blocked & ~free[j_free]          # more active rows than slots: cannot happen in exact arithmetic
+        done = ~finite | (stationary & ~drop) | full
+        status = jnp.where(~finite | full, STATUS_NUMERICAL, st.status)
+        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop)
+
+    st = LevelState(x, slots, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), jnp.int32),
+                    jnp.zeros((), bool))
+    st = jax.lax.while_loop(cond, body, st)
+    status = jnp.where(st.done, st.status, STATUS_MAX_ITER)
+    return st.x, st.slots, st.it, status

@@ -1,0 +1,181 @@
+"""The cascade: levels solved in priority order, each in the null space of the equalities above
+and under the inequalities above relaxed by their frozen optimal slacks; then a minimum-norm
+level that fixes whatever freedom is left."""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+
+from .active_set import STATUS_OK, LevelParams, solve_level
+from .linalg import append_rows
+from .task import Task
+
+
+class HQPWarmStart(NamedTuple):
+    """What a previous solve learnt, per level (shapes of that level's inequality rows):
+    ``active``: rows in the final working set; ``violated``: rows with a positive slack."""
+
+    active: Tuple[jnp.ndarray, ...]
+    violated: Tuple[jnp.ndarray, ...]
+
+
+class HQPResult(NamedTuple):
+    """``x`` (nx,). Per level k: ``w[k]`` = A_k x - b_k (neq_k,), ``v[k]`` = max(0, D_k x - f_k)
+    (nin_k,), both zero on masked rows, evaluated at the returned x; ``active[k]`` (nin_k,) bool:
+    level k's own inequality rows in the final working set (held at their relaxed bound).
+    ``iterations`` (L,) active-set iterations per level, ``final_iterations`` those of the
+    minimum-norm level; ``status``: 0 ok, 1 an iteration bound was hit (x is the best feasible
+    iterate), 2 numerical fallback (a factorisation failed; x is the last good iterate);
+    ``level_status`` (L,); ``rank``: rank of all equality rows held."""
+
+    x: jnp.ndarray
+    w: Tuple[jnp.ndarray, ...]
+    v: Tuple[jnp.ndarray, ...]
+    active: Tuple[jnp.ndarray, ...]
+    iterations: jnp.ndarray
+    final_iterations: jnp.ndarray
+    status: jnp.ndarray
+    level_status: jnp.ndarray
+    rank: jnp.ndarray
+
+    @property
+    def warm(self) -> HQPWarmStart:
+        """The warm start for the next solve of a similar stack (carry it in an env state)."""
+        return HQPWarmStart(tuple(self.active), tuple(vk > 0 for vk in self.v))
+
+
+def default_params(dtype, nx: int, max_iter=None, tol=None, reg=None, rank_tol=None):
+    """Tolerances by precision. float64: close to the exact lexicographic optimum; float32: the
+    proximal weight must stay well above rounding (normal equations square the condition)."""
+    f64 = jnp.dtype(dtype) == jnp.float64
+    d = dict(tol=1e-9, reg=1e-12, dep=1e-9, lam=1e-9, rank=1e-9) if f64 else \
+        dict(tol=1e-4, reg=1e-6, dep=1e-5, lam=1e-4, rank=1e-3)
+    p = LevelParams(
+        max_iter=int(max_iter if max_iter is not None else 3 * nx + 10),
+        tol=float(tol if tol is not None else d["tol"]),
+        reg=float(reg if reg is not None else d["reg"]),
+        dep_tol=d["dep"],
+        lam_tol=d["lam"],
+    )
+    return p, float(rank_tol if rank_tol is not None else d["rank"])
+
+
+def _pad_rows(M, rows):
+    return jnp.pad(M, [(0, rows - M.shape[0])] + [(0, 0)] * (M.ndim - 1))
+
+
+def _warm_masks(warm_start, tasks, mi):
+    """Accept an HQPWarmStart, an HQPResult, or a bare tuple of per-level active masks."""
+    if warm_start is None:
+        return None
+    if isinstance(warm_start, HQPResult):
+        warm_start = warm_start.warm
+    if isinstance(warm_start, HQPWarmStart):
+        act, vio = warm_start.active, warm_start.violated
+    else:
+        act, vio = tuple(warm_start), tuple(jnp.zeros(t.nin, bool) for t in tasks)
+    wa = jnp.stack([_pad_rows(jnp.asarray(a, bool), mi) for a in act])
+    wv = jnp.stack([_pad_rows(jnp.asarray(v, bool), mi) for v in vio])
+    return wa, wv
+
+
+def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = None,
+          tol: Optional[float] = None, reg: Optional[float] = None, rank_tol: Optional[float] = None,
+          min_norm: bool = True) -> HQPResult:
+    """Solve the hierarchy ``tasks`` (highest priority first). Pure; shapes fixed at trace time;
+    works under ``jit``/``vmap``; the dtype follows the inputs.
+
+    ``max_iter``: active-set iterations per level (default 3 nx + 10); ``tol``: stationarity
+    tolerance (relative, in units of the slack norm); ``reg``: proximal weight relative to each
+    level's scale; ``rank_tol``: relative threshold for dependent equality rows; ``min_norm``:
+    finish with the minimum-norm x over the optimal set (otherwise x is the last level's iterate,
+    which depends on the path).
+    """
+    tasks = list(tasks)
+    if not tasks:
+        raise ValueError("solve() needs at least one task")
+    L = len(tasks)
+    nx = tasks[0].A.shape[-1]
+    dtype = jnp.result_type(*[t.A for t in tasks], *[t.b for t in tasks], *[t.D for t in tasks], *[t.f for t in tasks])
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.float32
+    params, rank_tol = default_params(dtype, nx, max_iter, tol, reg, rank_tol)
+    me = max(1, max(t.neq for t in tasks))
+    mi = max(1, max(t.nin for t in tasks))
+
+    # Pad every level to the same shapes so one scan body (compiled once) serves all levels.
+    As, bs, ems, Ds, fs, ims = [], [], [], [], [], []
+    for t in tasks:
+        em, im = t.masks()
+        A = jnp.asarray(t.A, dtype) * em[:, None]
+        D = jnp.asarray(t.D, dtype) * im[:, None]
+        As.append(_pad_rows(A, me)); bs.append(_pad_rows(jnp.asarray(t.b, dtype) * em, me))
+        ems.append(_pad_rows(em, me))
+        Ds.append(_pad_rows(D, mi)); fs.append(_pad_rows(jnp.asarray(t.f, dtype) * im, mi))
+        ims.append(_pad_rows(im, mi))
+    A, b, em, D, f, im = map(jnp.stack, (As, bs, ems, Ds, fs, ims))
+    dn = jnp.linalg.norm(D, axis=-1)                       # (L, mi)
+    hard_ok = im & (dn > 0)                                # a zero row 0 <= f + v is always met once frozen
+    G = (D / jnp.where(dn > 0, dn, 1.0)[..., None]).reshape(L * mi, nx)
+    warm = _warm_masks(warm_start, tasks, mi)
+    ns = nx                                                # at most nx independent active rows
+
+    def level(carry, xs):
+        x, Q, rank, h, hmask, slots, = carry
+        k, Ak, bk, emk, Dk, fk, imk, hok, dnk, wak, wvk = xs
+        N = jnp.eye(nx, dtype=dtype) - Q @ Q.T
+        lw = None
+        if warm is not None:
+            rows = warm[0].reshape(-1) & hmask
+            lw = (jnp.nonzero(rows, size=ns, fill_value=-1)[0].astype(jnp.int32), wvk & imk)
+        x, slots, it, st = solve_level(x, N, G, h, hmask, slots, Ak, bk, Dk, fk, params, lw)
+        # Freeze: this level's rows become hard, relaxed by their optimal slacks.
+        vk = jnp.maximum(Dk @ x - fk, 0.0)
+        hk = jnp.where(hok, (fk + vk) / jnp.where(dnk > 0, dnk, 1.0), 0.0)
+        h = jax.lax.dynamic_update_slice(h, hk, (k * mi,))
+        hmask = jax.lax.dynamic_update_slice(hmask, hok, (k * mi,))
+        Q, rank, _ = append_rows(Q, rank, Ak, emk, rank_tol)
+        # A working-set row may now be implied by the new equalities: drop it (it stays tight).
+        keep = _independent_slots(Q, rank, G, slots, rank_tol)
+        slots = jnp.where(keep, slots, -1)
+        return (x, Q, rank, h, hmask, slots), (it, st)
+
+    x0 = jnp.zeros(nx, dtype)
+    carry = (x0, jnp.zeros((nx, nx), dtype), jnp.zeros((), jnp.int32), jnp.zeros(L * mi, dtype),
+             jnp.zeros(L * mi, bool), jnp.full((ns,), -1, jnp.int32))
+    wa_s, wv_s = (warm if warm is not None else (jnp.zeros((L, mi), bool), jnp.zeros((L, mi), bool)))
+    xs = (jnp.arange(L, dtype=jnp.int32), A, b, em, D, f, im, hard_ok, dn, wa_s, wv_s)
+    (x, Q, rank, h, hmask, slots), (iters, lstat) = jax.lax.scan(level, carry, xs)
+
+    final_it = jnp.zeros((), jnp.int32)
+    final_st = jnp.zeros((), jnp.int32)
+    if min_norm:
+        N = jnp.eye(nx, dtype=dtype) - Q @ Q.T
+        lw = None
+        if warm is not None:
+            lw = (jnp.nonzero(warm[0].reshape(-1) & hmask, size=ns, fill_value=-1)[0].astype(jnp.int32),
+                  jnp.zeros(1, bool))
+        I = jnp.eye(nx, dtype=dtype)
+        zD = jnp.zeros((1, nx), dtype)
+        p_final = params._replace(reg=0.0)                 # the identity objective is already strictly convex
+        x, slots, final_it, final_st = solve_level(x, N, G, h, hmask, slots, I, jnp.zeros(nx, dtype),
+                                                   zD, jnp.zeros(1, dtype), p_final, lw)
+
+    active_all = jnp.zeros(L * mi, bool).at[jnp.maximum(slots, 0)].max(slots >= 0).reshape(L, mi)
+    w, v, act = [], [], []
+    for k, t in enumerate(tasks):
+        w.append((A[k] @ x - b[k])[: t.neq] * em[k][: t.neq])
+        v.append((jnp.maximum(D[k] @ x - f[k], 0.0) * im[k])[: t.nin])
+        act.append(active_all[k][: t.nin])
+    status = jnp.maximum(jnp.max(lstat), final_st).astype(jnp.int32)
+    return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank)
+
+
+def _independent_slots(Q, rank, G, slots, tau):
+    from .linalg import append_rows as _ar
+    rows = G[jnp.maximum(slots, 0)]
+    _, _, kept = _ar(Q, rank, rows, slots >= 0, tau)
+    return kept

@@ -1,0 +1,84 @@
+"""Small dense kernels the cascade is built from: Cholesky solves and a rank-revealing
+Gram-Schmidt for the row space of the held equalities. No SVD, no QR (both are slow batched
+on GPUs, see ../shared/FACTS.md); everything is matmuls, Cholesky and short loops."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+
+
+def cho_solve(L, B):
+    """Solve (L L^T) X = B for lower-triangular L."""
+    Y = solve_triangular(L, B, lower=True)
+    return solve_triangular(L, Y, lower=True, trans=1)
+
+
+def _gs_step(i, carry, rows, mask, tau):
+    Q, rank, kept = carry
+    nx = Q.shape[0]
+    tiny = jnp.finfo(Q.dtype).tiny
+    a = rows[i]
+    na = jnp.linalg.norm(a)
+    r = a - Q @ (Q.T @ a)
+    r = r - Q @ (Q.T @ r)
+    nr = jnp.linalg.norm(r)
+    keep = mask[i] & (nr > tau * na) & (na > tiny) & (rank < nx)
+    col = r / jnp.maximum(nr, tiny)
+    Qn = jax.lax.dynamic_update_slice(Q, col[:, None], (jnp.zeros((), rank.dtype), jnp.minimum(rank, nx - 1)))
+    Q = jnp.where(keep, Qn, Q)
+    return Q, rank + keep.astype(rank.dtype), kept.at[i].set(keep)
+
+
+def append_rows(Q, rank, rows, mask, tau):
+    """Grow the orthonormal basis ``Q`` (nx, nx; columns ``>= rank`` are zero) of a row space by
+    ``rows`` (m, nx) where ``mask``. Returns ``(Q, rank, kept)``.
+
+    Classical Gram-Schmidt applied twice ("twice is enough") per row, so the basis stays
+    orthonormal to working precision in float32 too. A row whose component outside the current
+    span is below ``tau`` times its own norm is dependent and dropped: that is the rank decision,
+    relative to the row's scale, so duplicated rows, rows already fixed by higher levels and zero
+    rows all fall out here.
+    """
+    init = (Q, rank, jnp.zeros(rows.shape[0], bool))
+    return jax.lax.fori_loop(0, rows.shape[0], lambda i, c: _gs_step(i, c, rows, mask, tau), init)
+
+
+def eqp_step(H, g, N, C, occ, dh, eps=0.0, sweeps=2):
+    """Step of the equality-constrained sub-problem of an active-set iteration.
+
+    minimise 1/2 p^T H p + g^T p  s.t.  p in null(E) (projector ``N``),  C p = dh on occupied
+    slots ``occ``. The rows of ``C`` are independent inside null(E) by construction of the
+    active set, so their Gram matrix (padded with ones on empty slots) is SPD and one Cholesky
+    gives the projector P onto null(E) and null(C). The reduced Hessian P H P is made SPD on the
+    complement by adding (I - P), which leaves the solution unchanged (it lives in range(P)).
+
+    Returns the step, the multipliers of the slots (for ``min f s.t. C x <= h``: >= 0 at an
+    optimum), the smallest pivot of the Gram factor (an independence check for warm starts) and
+    the projected gradient P g.
+    """
+    nx = H.shape[0]
+    eye = jnp.eye(nx, dtype=H.dtype)
+    Ct = (C * occ[:, None]) @ N
+    # A tiny diagonal keeps nearly dependent (but admitted) rows factorisable in float32.
+    gram = Ct @ Ct.T + jnp.diag(1.0 - occ) + 1e2 * jnp.finfo(H.dtype).eps * jnp.eye(C.shape[0], dtype=H.dtype)
+    Lg = jnp.linalg.cholesky(gram)
+    GCt = cho_solve(Lg, Ct)                      # Gram^{-1} Ct, (ns, nx)
+    P = N - Ct.T @ GCt
+    P = 0.5 * (P + P.T)
+    ph = GCt.T @ (dh * occ)                      # min-norm step onto the slot targets
+    K = P @ H @ P + (eye - P)
+    Lk = jnp.linalg.cholesky(K)
+    rhs = -(P @ (g + H @ ph))
+    py = cho_solve(Lk, rhs[:, None])[:, 0]
+    # Iterative refinement towards the unregularised step (H - eps I), reusing the factor: each
+    # sweep shrinks the proximal bias by eps / (sigma^2 + eps) along every direction.
+    def sweep(_, py):
+        res = rhs - (P @ ((H @ py) - eps * py) + py - P @ py)
+        return py + cho_solve(Lk, res[:, None])[:, 0]
+    py = jax.lax.fori_loop(0, sweeps, sweep, py)
+    py = P @ py                                  # drop rounding outside range(P)
+    p = ph + py
+    lam = -(GCt @ (H @ p + g))
+    return p, lam, jnp.min(jnp.diag(Lg)), P @ g
