@@ -1,0 +1,268 @@
+"""The learning half: one jitted training step, losses, exact resume, checkpoint safety, CLI.
+
+The training step is compiled once (tiny config) for the whole module and reused; the CLI test
+uses the same config, so ``get_trainer``'s per-process cache hands it the same compiled step.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wbcl_jax.rl import checkpoint
+from wbcl_jax.rl import config as config_lib
+
+TINY = {
+    "name": "tiny",
+    "num_envs": 4,
+    "unroll_length": 4,
+    "total_steps": 48,
+    "env": {"history_length": 4, "episode_length": 12},
+    "ppo": {"num_epochs": 1, "num_minibatches": 2},
+    "curriculum": {"penalty_ramp_iters": 4, "cmd_mode": "linear", "cmd_ramp_iters": 4},
+    "checkpoint_every": 2,
+}
+# orbax closes its asyncio loop after a failed read; the leftover callback warning is harmless.
+pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_cfg():
+    return config_lib.from_dict(TINY)
+
+
+@pytest.fixture(scope="module")
+def trainer(tiny_cfg):
+    from wbcl_jax.rl.train import get_trainer
+
+    return get_trainer(tiny_cfg)
+
+
+@pytest.fixture(scope="module")
+def state0(trainer):
+    return trainer.init()
+
+
+@pytest.fixture(scope="module")
+def step(trainer, state0):
+    return trainer.compiled_step(state0)
+
+
+@pytest.fixture(scope="module")
+def after_one(step, state0):
+    return step(state0)
+
+
+def _leaves_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+# ---------------------------------------------------------------------------- the training step
+def test_one_step_runs_and_losses_finite(after_one):
+    state1, metrics = after_one
+    m = {k: float(v) for k, v in metrics.items()}
+    assert int(state1.iteration) == 1
+    losses = {k: v for k, v in m.items() if k.startswith("loss/")}
+    for name in ("policy_loss", "v_loss", "entropy_loss", "student_loss", "student_latent_loss",
+                 "student_action_loss", "estimator_loss", "estimator_velocity_mse", "estimator_contact_bce",
+                 "estimator_friction_mse"):
+        assert f"loss/{name}" in losses, name
+    bad = {k: v for k, v in losses.items() if not np.isfinite(v)}
+    assert not bad, bad
+    for term in ("tracking_lin_vel", "tracking_ang_vel", "joint_motion", "energy", "lin_vel_z", "action_rate",
+                 "action_jerk", "hazard_slip", "hazard_torque", "hazard_collision", "reward"):
+        assert f"env/{term}" in m and np.isfinite(m[f"env/{term}"]), term
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(state1.params))
+
+
+def test_curricula_advance(step, after_one):
+    state1, m1 = after_one
+    state2, m2 = step(state1)
+    # Linear schedules of the tiny config: penalty 0.1 -> 1 and cmd 0 -> 1 over 4 iterations.
+    assert float(m1["curriculum/penalty_scale"]) == pytest.approx(0.1)
+    assert float(state2.curriculum["penalty_scale"]) == pytest.approx(0.1 + 0.9 * 2 / 4)
+    assert float(state2.curriculum["cmd_progress"]) == pytest.approx(0.5)
+    assert float(state2.env_state.info["cmd_progress"][0]) == pytest.approx(0.25)  # set at the start of it 2
+
+
+def test_student_and_estimator_losses_fall_on_fixed_batch(trainer):
+    """A few gradient steps on one fixed batch (separately jitted small update) reduce both losses."""
+    import optax
+
+    from wbcl_jax.rl import losses
+    from wbcl_jax.rl.networks import estimate_to_features
+
+    nets, cfg = trainer.nets, trainer.cfg
+    k = trainer.env_cfg.history_length
+    keys = jax.random.split(jax.random.PRNGKey(1), 6)
+    b = 64
+    hist = jax.random.normal(keys[0], (b, k + 1, 64))
+    target = jnp.concatenate([jax.random.normal(keys[1], (b, 3)) * 0.5,
+                              (jax.random.uniform(keys[2], (b, 6)) > 0.5).astype(jnp.float32),
+                              jax.random.uniform(keys[3], (b, 1), minval=0.3, maxval=1.2)], axis=-1)
+    obs = {"state": hist[:, -1], "history": hist, "privileged": jax.random.normal(keys[4], (b, 76)),
+           "estimator_target": target, "e_hat": estimate_to_features(jnp.zeros((b, 10)))}
+    params = nets.init(keys[5], k)
+    norm = nets.init_normalizer()
+    opt = optax.adam(3e-3)
+
+    @jax.jit
+    def fit(params):
+        def body(carry, _):
+            sp, ep, sos, eos = carry
+            (ls, _), gs = jax.value_and_grad(losses.student_loss, has_aux=True)(
+                sp, params["policy"], norm, obs, nets, cfg.student)
+            (le, _), ge = jax.value_and_grad(losses.estimator_loss, has_aux=True)(ep, norm, obs, nets, cfg.estimator)
+            us, sos = opt.update(gs, sos)
+            ue, eos = opt.update(ge, eos)
+            return (optax.apply_updates(sp, us), optax.apply_updates(ep, ue), sos, eos), (ls, le)
+
+        init = (params["student"], params["estimator"], opt.init(params["student"]), opt.init(params["estimator"]))
+        return jax.lax.scan(body, init, None, length=60)[1]
+
+    ls, le = jax.device_get(fit(params))
+    assert ls[-1] < 0.5 * ls[0], (ls[0], ls[-1])
+    assert le[-1] < 0.7 * le[0], (le[0], le[-1])
+
+
+# ---------------------------------------------------------------------------- checkpoints
+def test_save_resume_equals_uninterrupted(trainer, step, state0, tmp_path):
+    s = state0
+    for _ in range(3):
+        s, m_ref = step(s)
+    s2 = state0
+    for _ in range(2):
+        s2, _ = step(s2)
+    path = checkpoint.save(tmp_path, s2, 2)
+    del s2
+    restored, meta = checkpoint.restore(path, trainer.abstract_state())
+    assert meta["step"] == 2
+    resumed, m_res = step(restored)
+    assert _leaves_equal(s, resumed), "resumed state differs from the uninterrupted run"
+    assert _leaves_equal(m_ref, m_res)
+
+
+def test_corrupt_checkpoint_refused(trainer, after_one, tmp_path):
+    state1, _ = after_one
+    path = checkpoint.save(tmp_path, state1, 1)
+    files = sorted((p for p in (path / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    big = files[-1]
+    data = bytearray(big.read_bytes())
+    for i in range(0, len(data), 7):
+        data[i] ^= 0x5A
+    big.write_bytes(bytes(data))
+    with pytest.raises(checkpoint.CheckpointError, match="corrupt") as e:
+        checkpoint.restore(path, trainer.abstract_state())
+    assert str(path) in str(e.value)
+    # A truncated meta.json too.
+    path2 = checkpoint.save(tmp_path / "b", state1, 1)
+    (path2 / "meta.json").write_text('{"format": "wbcl_jax.tr')
+    with pytest.raises(checkpoint.CheckpointError, match="corrupt") as e:
+        checkpoint.restore(path2, trainer.abstract_state())
+    assert str(path2) in str(e.value)
+
+
+def test_incompatible_checkpoint_refused(trainer, after_one, tmp_path):
+    from wbcl_jax.rl.networks import NetworkConfig, Networks
+
+    state1, _ = after_one
+    path = checkpoint.save(tmp_path, state1, 1)
+    other = Networks(NetworkConfig(policy_layers=(64, 32))).init(jax.random.PRNGKey(0), 4)
+    template = trainer.abstract_state()
+    template = template.replace(params=jax.eval_shape(lambda: other))
+    with pytest.raises(checkpoint.CheckpointError, match="incompatible") as e:
+        checkpoint.restore(path, template)
+    assert str(path) in str(e.value) and "pi_b" in str(e.value)
+
+
+def test_failed_save_keeps_previous_checkpoint(trainer, after_one, tmp_path, monkeypatch):
+    state1, _ = after_one
+    good = checkpoint.save(tmp_path, state1, 1)
+
+    class Failing:
+        def save(self, directory, *a, **k):
+            pathlib.Path(directory).mkdir(parents=True)
+            (pathlib.Path(directory) / "partial").write_bytes(b"half")
+            raise OSError("disk full (simulated)")
+
+    monkeypatch.setattr(checkpoint, "_checkpointer", lambda: Failing())
+    with pytest.raises(OSError, match="disk full"):
+        checkpoint.save(tmp_path, state1, 2)
+    with pytest.raises(OSError):  # a failing re-save of the same step must not destroy it either
+        checkpoint.save(tmp_path, state1, 1)
+    monkeypatch.undo()
+    assert checkpoint.latest(tmp_path) == good
+    assert not list(tmp_path.glob(".tmp-*"))
+    restored, _ = checkpoint.restore(good, trainer.abstract_state())
+    assert _leaves_equal(restored, state1)
+
+
+def test_keep_last_few(after_one, tmp_path):
+    state1, _ = after_one
+    for i in range(1, 5):
+        checkpoint.save(tmp_path, state1, i, keep=2)
+    assert [p.name for p in checkpoint.list_checkpoints(tmp_path)] == ["step_00000003", "step_00000004"]
+
+
+def test_policy_from_checkpoint(tiny_cfg, after_one, tmp_path):
+    from wbcl_jax.rl.policy import Policy
+
+    state1, _ = after_one
+    checkpoint.save(tmp_path / "checkpoints", state1, 1, meta={"config": tiny_cfg.to_dict()})
+    pol = Policy.from_checkpoint(tmp_path)
+    obs = jax.tree_util.tree_map(lambda x: x[0], state1.env_state.obs)
+    a, aux = pol.student_fn()({"state": obs["state"], "history": obs["history"]})
+    assert a.shape == (18,) and np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1)
+    assert aux["e_hat"]["contact"].shape == (6,)
+    at, _ = pol.teacher_fn()(obs)
+    assert at.shape == (18,)
+
+
+# ---------------------------------------------------------------------------- config
+def test_config_unknown_key_is_an_error(tmp_path):
+    bad = dict(TINY, ppo={"learning_rat": 1e-3})
+    f = tmp_path / "bad.json"
+    f.write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match=r"ppo.*learning_rat"):
+        config_lib.load(f)
+    with pytest.raises(ValueError, match="bogus"):
+        config_lib.from_dict(dict(TINY, env={"bogus": 1}))
+
+
+def test_experiment_configs_load():
+    files = sorted((REPO / "experiments").glob("*.json"))
+    assert {f.stem for f in files} >= {"cpu_small", "flat", "rough", "flat_pd", "e2e", "rma"}
+    for f in files:
+        cfg = config_lib.load(f)
+        assert cfg.num_iterations >= 1
+
+
+# ---------------------------------------------------------------------------- CLI end to end
+@pytest.mark.slow
+def test_cli_trains_checkpoints_and_resumes(trainer, tmp_path, capsys):
+    from wbcl_jax import train as cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    assert "--chunk-minutes" in capsys.readouterr().out
+    cfg_file = tmp_path / "tiny.json"
+    cfg_file.write_text(json.dumps(TINY))
+    out = tmp_path / "run"
+    assert cli.main(["--config", str(cfg_file), "--out", str(out), "--iterations", "2", "--no-progress"]) == 0
+    status = json.loads((out / "status.json").read_text())
+    assert status["finished"] and status["iteration"] == 2
+    assert checkpoint.latest(out / "checkpoints").name == "step_00000002"
+    assert (out / "metrics.jsonl").read_text().count("\n") == 2
+    assert list((out / "tb").glob("events.*"))
+    assert cli.main(["--config", str(cfg_file), "--out", str(out), "--iterations", "3", "--resume",
+                     "--no-progress"]) == 0
+    status = json.loads((out / "status.json").read_text())
+    assert status["iteration"] == 3 and status["resumed_from"].endswith("step_00000002")

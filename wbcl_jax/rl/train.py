@@ -1,0 +1,436 @@
+"""The training program: one jitted step = rollout + PPO epochs + student + estimator updates.
+
+``Trainer(cfg).step(state)`` runs one iteration of
+
+  1. the curricula's current values written into every env (``HexapodEnv.set_curriculum``);
+  2. a ``lax.scan`` rollout of ``unroll_length`` steps of the vmapped env, the teacher acting
+     (pi_b on o_t, z = phi(d_t) and the estimator's e_hat), Brax-style transitions;
+  3. the observation normaliser updated on the rollout (Brax's running statistics);
+  4. ``num_epochs`` x ``num_minibatches`` SGD steps, each: Brax's PPO loss on the teacher and the
+     value function (adaptive-KL learning rate), the student's distillation loss on sigma, the
+     estimator's supervised loss on pi_e, each with its own optax optimiser;
+  5. the curricula advanced (penalty-weight ramp, command range), the iteration counter + 1.
+
+Everything the next iteration depends on is in :class:`TrainState`, so a checkpoint of it
+resumes bit-identically. Data parallelism: the step is written per device, reductions over
+envs go through ``_psum``/``_pmean`` with ``axis_name``; ``Trainer(..., devices=n)`` wraps the
+same function in ``shard_map`` with the envs split over a 1-D mesh (gradients averaged).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import pathlib
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from brax.training import gradients
+from brax.training import types as brax_types
+from brax.training.acme import running_statistics
+from flax import struct
+
+from wbcl_jax.rl import losses
+from wbcl_jax.rl.config import TrainConfig
+from wbcl_jax.rl.networks import NORM_KEYS, Networks, estimate_to_features
+
+AXIS = "dev"
+
+
+@struct.dataclass
+class TrainState:
+    params: dict
+    opt_state: dict
+    normalizer: Any
+    curriculum: dict  # {'penalty_scale': (), 'cmd_progress': ()}
+    env_state: Any  # brax State, batched over envs
+    ep_return: jax.Array  # (E,) running undiscounted return of each env's current episode
+    ep_length: jax.Array  # (E,)
+    rng: jax.Array
+    iteration: jax.Array  # int32 ()
+
+
+def make_follower(name: str, spec):
+    if name == "pd":
+        from wbcl_jax.follower import PDFollower
+
+        return PDFollower(spec)
+    if name == "wbc":
+        try:
+            from wbcl_jax.follower.wbc import WholeBodyFollower  # lazy: the QP stack is heavy to import
+        except ImportError as e:
+            raise ImportError(f"follower 'wbc' needs wbcl_jax.follower.wbc.WholeBodyFollower: {e}") from e
+        return WholeBodyFollower(spec)
+    raise ValueError(f"unknown follower {name!r}; use 'pd' or 'wbc'")
+
+
+def make_env(cfg: TrainConfig):
+    from wbcl_jax import robot as robot_lib
+    from wbcl_jax.envs import HexapodEnv
+
+    env_cfg = cfg.env_config()
+    spec = robot_lib.robot_spec(robot_lib.load_model(env_cfg.scene))
+    return HexapodEnv(env_cfg, follower=make_follower(cfg.follower, spec))
+
+
+def _ppo_optimizer(cfg):
+    # inject_hyperparams exposes the learning rate in the optimiser state, where the adaptive-KL
+    # rule changes it (and where a checkpoint keeps it).
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                       optax.inject_hyperparams(optax.adam)(learning_rate=cfg.learning_rate))
+
+
+def _aux_optimizer(cfg):
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate))
+
+
+def _tree_asarray(tree):
+    return jax.tree_util.tree_map(jnp.asarray, tree)
+
+
+class Trainer:
+    """Builds the env, networks and optimisers of a config; ``init`` and the jitted ``step``."""
+
+    def __init__(self, cfg: TrainConfig, env=None, devices: int | None = None):
+        self.cfg = cfg
+        self.env = env if env is not None else make_env(cfg)
+        self.env_cfg = self.env.cfg
+        self.nets = Networks(cfg.networks)
+        self.ppo_opt = _ppo_optimizer(cfg.ppo)
+        self.student_opt = _aux_optimizer(cfg.student)
+        self.estimator_opt = _aux_optimizer(cfg.estimator)
+        self._reset = jax.jit(jax.vmap(self.env.reset))
+        self._compiled = None
+        self.n_devices = devices or 1
+        if cfg.num_envs % self.n_devices:
+            raise ValueError(f"num_envs {cfg.num_envs} must be divisible by the device count {self.n_devices}")
+        self.local_envs = cfg.num_envs // self.n_devices
+        if self.local_envs % cfg.ppo.num_minibatches:
+            raise ValueError(f"envs per device ({self.local_envs}) must be divisible by num_minibatches "
+                             f"({cfg.ppo.num_minibatches})")
+        if self.n_devices == 1:
+            self.mesh = None
+            self.step = jax.jit(functools.partial(self._step, axis_name=None), donate_argnums=())
+        else:
+            self.mesh = jax.sharding.Mesh(np.asarray(jax.devices()[: self.n_devices]), (AXIS,))
+            self.step = jax.jit(self._sharded_step())
+
+    # ------------------------------------------------------------------ schedules
+    def schedule(self, iteration, tracking, cur):
+        """Curriculum values for the next iteration (pure, traced)."""
+        c = self.cfg.curriculum
+        it = iteration.astype(jnp.float32)
+        ramp = jnp.minimum(it / max(c.penalty_ramp_iters, 1), 1.0)
+        penalty = c.penalty_start + (1.0 - c.penalty_start) * ramp
+        if c.cmd_mode == "adaptive":
+            cmd = jnp.where(tracking > c.cmd_threshold, cur["cmd_progress"] + c.cmd_step, cur["cmd_progress"])
+        elif c.cmd_mode == "linear":
+            cmd = c.cmd_start + (1.0 - c.cmd_start) * jnp.minimum(it / max(c.cmd_ramp_iters, 1), 1.0)
+        else:
+            cmd = jnp.asarray(c.cmd_start)
+        return {"penalty_scale": jnp.asarray(penalty, jnp.float32),
+                "cmd_progress": jnp.clip(cmd, 0.0, 1.0).astype(jnp.float32)}
+
+    def schedule_description(self) -> dict:
+        """What the logs and checkpoints record about the curricula."""
+        c = self.cfg.curriculum
+        return {
+            "penalty_scale": f"linear {c.penalty_start} -> 1.0 over {c.penalty_ramp_iters} iterations, "
+                             f"multiplying the penalty terms' Table II weights",
+            "cmd_progress": ({"adaptive": f"+{c.cmd_step} whenever mean tracking_lin_vel > {c.cmd_threshold}",
+                              "linear": f"linear {c.cmd_start} -> 1.0 over {c.cmd_ramp_iters} iterations",
+                              "fixed": f"fixed at {c.cmd_start}"}[c.cmd_mode]
+                             + "; ranges grow to the env's max (2.3 m/s, 2.6 rad/s)"),
+            "terrain": "env-side legged_gym promotion/demotion on the terrain_grid scene",
+        }
+
+    # ------------------------------------------------------------------ init
+    def init(self, seed: int | None = None, shard: bool = True) -> TrainState:
+        seed = self.cfg.seed if seed is None else seed
+        rng = jax.random.PRNGKey(seed)
+        rng, k_net, k_env = jax.random.split(rng, 3)
+        params = self.nets.init(k_net, self.env_cfg.history_length)
+        ppo_params = losses.PPONetworkParams(policy=params["policy"], value=params["value"])
+        opt_state = {"ppo": self.ppo_opt.init(ppo_params), "estimator": self.estimator_opt.init(params["estimator"])}
+        if "student" in params:
+            opt_state["student"] = self.student_opt.init(params["student"])
+        cur = {"penalty_scale": jnp.asarray(self.cfg.curriculum.penalty_start, jnp.float32),
+               "cmd_progress": jnp.asarray(self.cfg.curriculum.cmd_start, jnp.float32)}
+        env_state = self._reset(jax.random.split(k_env, self.cfg.num_envs))
+        env_state = self.env.set_curriculum(env_state, **cur)
+        e = self.cfg.num_envs
+        state = TrainState(params=params, opt_state=opt_state, normalizer=self.nets.init_normalizer(),
+                           curriculum=cur, env_state=env_state, ep_return=jnp.zeros(e), ep_length=jnp.zeros(e),
+                           rng=rng, iteration=jnp.zeros((), jnp.int32))
+        state = _tree_asarray(state)  # python scalars (e.g. the normaliser's std_eps) -> arrays: stable structure
+        return self.shard(state) if shard else state
+
+    # ------------------------------------------------------------------ sharding helpers
+    def state_specs(self, state):
+        """PartitionSpecs: env-batched fields split over the mesh axis, everything else replicated."""
+        P = jax.sharding.PartitionSpec
+        rep = jax.tree_util.tree_map(lambda _: P(), state)
+        split = lambda t: jax.tree_util.tree_map(lambda _: P(AXIS), t)  # noqa: E731
+        return rep.replace(env_state=split(state.env_state), ep_return=P(AXIS), ep_length=P(AXIS))
+
+    def shard(self, state):
+        if self.mesh is None:
+            return state
+        specs = self.state_specs(state)
+        shardings = jax.tree_util.tree_map(lambda s: jax.sharding.NamedSharding(self.mesh, s), specs)
+        return jax.device_put(state, shardings)
+
+    def _sharded_step(self):
+        P = jax.sharding.PartitionSpec
+        trainer = self
+
+        def run(state):
+            specs = trainer.state_specs(state)
+            f = jax.shard_map(functools.partial(trainer._step, axis_name=AXIS), mesh=trainer.mesh,
+                              in_specs=(specs,), out_specs=(specs, P()), check_vma=False)
+            return f(state)
+
+        return run
+
+    # ------------------------------------------------------------------ the step
+    def _step(self, state: TrainState, axis_name=None):
+        cfg, nets, env = self.cfg, self.nets, self.env
+        E, T = self.local_envs, cfg.unroll_length
+
+        def psum(x):
+            return jax.lax.psum(x, axis_name) if axis_name else x
+
+        def pmean(x):
+            return jax.lax.pmean(x, axis_name) if axis_name else x
+
+        dev = jax.lax.axis_index(axis_name) if axis_name else 0
+        env_ids = jnp.arange(E) + dev * E  # global env index: per-env keys independent of the device split
+
+        rng, k_roll, k_sgd = jax.random.split(state.rng, 3)
+        env_state = env.set_curriculum(state.env_state, **state.curriculum)
+        params, norm = state.params, state.normalizer
+
+        # ---------------- rollout
+        def act(env_state, key):
+            obs = env_state.obs
+            e_hat = estimate_to_features(nets.estimate_raw(norm, params["estimator"], obs))
+            obs_in = dict(obs, e_hat=e_hat)
+            logits = nets.teacher_logits(norm, params["policy"], obs_in)
+            keys = jax.vmap(jax.random.fold_in, (None, 0))(key, env_ids)
+            raw = jax.vmap(nets.dist.sample_no_postprocessing)(logits, keys)
+            return obs_in, logits, raw, nets.dist.log_prob(logits, raw), nets.dist.postprocess(raw)
+
+        def unroll(carry, key):
+            env_state, ep_ret, ep_len = carry
+            obs_in, logits, raw, log_prob, action = act(env_state, key)
+            nxt = jax.vmap(env.step)(env_state, action)
+            done = nxt.done
+            ep_ret = ep_ret + nxt.reward
+            ep_len = ep_len + 1
+            ep_stats = (jnp.sum(done * ep_ret), jnp.sum(done * ep_len), jnp.sum(done))
+            tr = brax_types.Transition(
+                observation=obs_in, action=action, reward=nxt.reward, discount=1.0 - done,
+                # Brax's loss bootstraps from next_observation[-1] through the value net only.
+                next_observation={"critic": nxt.obs["critic"]},
+                extras={"policy_extras": {"raw_action": raw, "log_prob": log_prob, "distribution_params": logits},
+                        "state_extras": {"truncation": nxt.info["truncation"]}})
+            step_metrics = {k: jnp.sum(v) for k, v in nxt.metrics.items()}
+            step_metrics["reward"] = jnp.sum(nxt.reward)
+            return (nxt, ep_ret * (1 - done), ep_len * (1 - done)), (tr, step_metrics, ep_stats)
+
+        (env_state, ep_return, ep_length), (data, step_metrics, ep_stats) = jax.lax.scan(
+            unroll, (env_state, state.ep_return, state.ep_length), jax.random.split(k_roll, T))
+        n_samples = psum(jnp.asarray(E * T, jnp.float32))
+        env_metrics = {k: psum(jnp.sum(v)) / n_samples for k, v in step_metrics.items()}
+        n_eps = psum(jnp.sum(ep_stats[2]))
+        env_metrics["episodes"] = n_eps
+        env_metrics["episode_return"] = psum(jnp.sum(ep_stats[0])) / jnp.maximum(n_eps, 1)
+        env_metrics["episode_length"] = psum(jnp.sum(ep_stats[1])) / jnp.maximum(n_eps, 1)
+
+        data = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), data)  # [E, T, ...] as Brax's loss wants
+        norm = running_statistics.update(norm, {k: data.observation[k] for k in NORM_KEYS},
+                                         pmap_axis_name=axis_name)
+
+        # ---------------- updates
+        ppo_update = gradients.gradient_update_fn(
+            functools.partial(losses.ppo_loss, nets=nets, cfg=cfg.ppo), self.ppo_opt, axis_name, has_aux=True)
+        student_update = gradients.gradient_update_fn(
+            functools.partial(losses.student_loss, nets=nets, cfg=cfg.student), self.student_opt, axis_name,
+            has_aux=True)
+        estimator_update = gradients.gradient_update_fn(
+            functools.partial(losses.estimator_loss, nets=nets, cfg=cfg.estimator), self.estimator_opt, axis_name,
+            has_aux=True)
+        pc = cfg.ppo
+
+        def minibatch(carry, mb):
+            params, opt_state, key = carry
+            key, k_loss = jax.random.split(key)
+            ppo_params = losses.PPONetworkParams(policy=params["policy"], value=params["value"])
+            (_, m), ppo_params, ppo_os = ppo_update(ppo_params, norm, mb, k_loss, optimizer_state=opt_state["ppo"])
+            m = {k: pmean(v) for k, v in m.items()}
+            lr = ppo_os[1].hyperparams["learning_rate"]
+            if pc.desired_kl > 0:  # legged_gym's adaptive rule, on the KL of this minibatch
+                lr = jnp.where(m["kl_mean"] > 2 * pc.desired_kl, lr / 1.5,
+                               jnp.where(m["kl_mean"] < pc.desired_kl / 2, lr * 1.5, lr))
+                lr = jnp.clip(lr, pc.min_learning_rate, pc.max_learning_rate)
+                inj = ppo_os[1]
+                ppo_os = (ppo_os[0], inj._replace(hyperparams={**inj.hyperparams, "learning_rate": lr}))
+            m["learning_rate"] = lr
+            params = dict(params, policy=ppo_params.policy, value=ppo_params.value)
+            opt_state = dict(opt_state, ppo=ppo_os)
+            flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), mb.observation)
+            if "student" in params:
+                (_, sm), sp, sos = student_update(params["student"], params["policy"], norm, flat,
+                                                  optimizer_state=opt_state["student"])
+                params, opt_state = dict(params, student=sp), dict(opt_state, student=sos)
+                m.update({k: pmean(v) for k, v in sm.items()})
+            (_, em), ep, eos = estimator_update(params["estimator"], norm, flat, optimizer_state=opt_state["estimator"])
+            params, opt_state = dict(params, estimator=ep), dict(opt_state, estimator=eos)
+            m.update({k: pmean(v) for k, v in em.items()})
+            return (params, opt_state, key), m
+
+        def epoch(carry, _):
+            params, opt_state, key = carry
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(jax.random.fold_in(k_perm, dev), E)
+            mbs = jax.tree_util.tree_map(
+                lambda x: x[perm].reshape((pc.num_minibatches, E // pc.num_minibatches) + x.shape[1:]), data)
+            return jax.lax.scan(minibatch, (params, opt_state, key), mbs)
+
+        (params, opt_state, _), loss_metrics = jax.lax.scan(
+            epoch, (state.params, state.opt_state, k_sgd), None, length=pc.num_epochs)
+        loss_metrics = {k: jnp.mean(v) for k, v in loss_metrics.items()}
+        loss_metrics["learning_rate"] = opt_state["ppo"][1].hyperparams["learning_rate"]
+
+        # ---------------- curricula
+        iteration = state.iteration + 1
+        cur = self.schedule(iteration, env_metrics["tracking_lin_vel"], state.curriculum)
+        metrics = {**{f"env/{k}": v for k, v in env_metrics.items()},
+                   **{f"loss/{k}": v for k, v in loss_metrics.items()},
+                   "curriculum/penalty_scale": state.curriculum["penalty_scale"],
+                   "curriculum/cmd_progress": state.curriculum["cmd_progress"]}
+        new = TrainState(params=params, opt_state=opt_state, normalizer=norm, curriculum=cur, env_state=env_state,
+                         ep_return=ep_return, ep_length=ep_length, rng=rng, iteration=iteration)
+        return new, metrics
+
+
+    # ------------------------------------------------------------------ compiled step, cached
+    def compiled_step(self, state):
+        """The step compiled ahead of time for ``state``'s shapes (once per Trainer)."""
+        if self._compiled is None:
+            self._compiled = self.step.lower(state).compile()
+        return self._compiled
+
+    def abstract_state(self):
+        """Shapes and dtypes of ``init()``'s state without running (or compiling) it: restore templates."""
+        return jax.eval_shape(lambda: self.init(shard=False))
+
+
+def host_metrics(metrics) -> dict[str, float]:
+    return {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+
+_TRAINERS: dict = {}
+_LOOP_ONLY = ("name", "total_steps", "log_every", "checkpoint_every", "keep_checkpoints")
+
+
+def get_trainer(cfg: TrainConfig, devices: int | None = None) -> Trainer:
+    """One Trainer (and so one compile) per distinct config in a process."""
+    # Fields that only steer the host loop do not change the compiled step.
+    d = {k: v for k, v in cfg.to_dict().items() if k not in _LOOP_ONLY}
+    key = (json.dumps(d, sort_keys=True, default=str), devices or 1)
+    if key not in _TRAINERS:
+        _TRAINERS[key] = Trainer(cfg, devices=devices)
+    return _TRAINERS[key]
+
+
+def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float | None = None,
+        progress: bool = True, devices: int | None = None, tensorboard: bool = True) -> dict:
+    """Trains ``cfg`` into ``out_dir`` (checkpoints/, tb/, metrics.jsonl, status.json, config.json).
+
+    With ``resume`` the latest checkpoint in ``out_dir/checkpoints`` is continued exactly. With
+    ``chunk_minutes`` the run stops cleanly (checkpoint written) once that much wall time has
+    passed, so a long run spans several time-limited commands: rerun with ``resume``.
+    Returns the final status dict.
+    """
+    from wbcl_jax.rl import checkpoint
+    from wbcl_jax.rl.logging import TrainLogger
+
+    t_begin = time.time()
+    out = pathlib.Path(out_dir)
+    ckpt_dir = out / "checkpoints"
+    out.mkdir(parents=True, exist_ok=True)
+    trainer = get_trainer(cfg, devices)
+    meta_base = {"config": cfg.to_dict(), "schedule": trainer.schedule_description(),
+                 "devices": trainer.n_devices}
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
+
+    last = checkpoint.latest(ckpt_dir) if resume else None
+    if last is not None:
+        template = trainer.abstract_state()
+        state, meta = checkpoint.restore(last, template)
+        state = trainer.shard(state)
+        resumed_from = str(last)
+    else:
+        if resume:
+            print(f"--resume: no checkpoint in {ckpt_dir}; starting fresh", file=sys.stderr)
+        state = trainer.init()
+        resumed_from = None
+    it = int(state.iteration)
+    total = cfg.num_iterations
+    logger = TrainLogger(out, total, initial=it, progress=progress, tensorboard=tensorboard)
+    logger.text("schedule", json.dumps(meta_base["schedule"], indent=1))
+    logger.text("config", json.dumps(cfg.to_dict(), indent=1, default=str))
+    t0 = time.time()
+    step = trainer.compiled_step(state)
+    compile_s = time.time() - t0
+    logger.message(f"compiled the training step in {compile_s:.1f} s "
+                   f"({cfg.num_envs} envs x {cfg.unroll_length} steps = {cfg.steps_per_iteration} env steps/it, "
+                   f"{total} iterations, follower {cfg.follower!r})")
+
+    def save(i):
+        return checkpoint.save(ckpt_dir, state, i, keep=cfg.keep_checkpoints,
+                               meta={**meta_base, "env_steps": i * cfg.steps_per_iteration})
+
+    chunk_stopped = False
+    saved_at = it
+    train_s = 0.0
+    try:
+        while it < total:
+            t_it = time.time()
+            state, metrics = step(state)
+            m = host_metrics(metrics)  # waits for the step
+            dt = time.time() - t_it
+            train_s += dt
+            it += 1
+            m["perf/env_steps_per_s"] = cfg.steps_per_iteration / dt
+            m["perf/iteration_s"] = dt
+            if it % cfg.log_every == 0 or it == total:
+                logger.log(it, it * cfg.steps_per_iteration, m)
+            logger.advance()
+            if not all(np.isfinite(v) for k, v in m.items() if k.startswith("loss/")):
+                bad = sorted(k for k, v in m.items() if k.startswith("loss/") and not np.isfinite(v))
+                raise FloatingPointError(f"non-finite losses at iteration {it}: {bad}")
+            if it % cfg.checkpoint_every == 0 and it < total:
+                save(it)
+                saved_at = it
+            if chunk_minutes is not None and time.time() - t_begin > 60 * chunk_minutes and it < total:
+                chunk_stopped = True
+                break
+    finally:
+        logger.close()
+    path = save(it) if (it != saved_at or last is None) else checkpoint.latest(ckpt_dir)
+    status = {"iteration": it, "total_iterations": total, "env_steps": it * cfg.steps_per_iteration,
+              "finished": it >= total, "chunk_stopped": chunk_stopped, "checkpoint": str(path),
+              "resumed_from": resumed_from, "compile_s": compile_s, "train_s": train_s,
+              "env_steps_per_s": (it - (int(meta.get("step", 0)) if last is not None else 0))
+              * cfg.steps_per_iteration / max(train_s, 1e-9)}
+    (out / "status.json").write_text(json.dumps(status, indent=1))
+    if status["finished"]:
+        (out / "DONE").write_text(str(path) + "\n")
+    return status
