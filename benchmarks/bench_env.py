@@ -51,6 +51,37 @@ def bench(n_envs: int, scene: str, steps: int, auto_reset: bool = True) -> dict:
             "ratio": env_sps / phys_sps, "compile_env_s": c_env, "compile_physics_s": c_phys}
 
 
+def bare_variants(n_envs: int, steps: int) -> list[dict]:
+    """Bare physics of model variants, to see what sets the physics cost: foot bodies fused into the
+    shanks (as MuJoCo's URDF import does) and the matmul precision."""
+    import mujoco
+
+    from wbcl_jax import robot
+
+    rows = []
+    for fuse in (False, True):
+        spec = mujoco.MjSpec.from_file(str(robot.scene_path("flat")))
+        if fuse:
+            spec.compiler.fusestatic = True
+        m = spec.compile()
+        mx = mjx.put_model(m)
+        d0 = mjx.make_data(mx).replace(qpos=jnp.asarray(m.qpos0).at[2].set(0.19))
+        data = jax.vmap(lambda _: d0)(jnp.arange(n_envs))
+        for precision in ("highest", "default"):
+            @jax.jit
+            def physics(data, mx=mx):
+                def body(d, _):
+                    return jax.vmap(lambda x: mjx.step(mx, x))(d), None
+                return jax.lax.scan(body, data, None, length=steps)[0]
+
+            with jax.default_matmul_precision(precision):
+                t, c = timeit(physics, data, repeats=3)
+            rows.append({"envs": n_envs, "fused_feet": fuse, "nbody": m.nbody, "precision": precision,
+                         "bare_physics_steps_per_s": n_envs * steps / t, "compile_s": c})
+            print(rows[-1], flush=True)
+    return rows
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--envs", type=int, nargs="+", default=[1024, 4096, 8192])
@@ -58,8 +89,14 @@ def main():
     p.add_argument("--steps", type=int, default=50, help="policy steps per timed call")
     p.add_argument("--quick", action="store_true", help="tiny CPU run")
     p.add_argument("--no-reset-variant", action="store_true", help="also time the env without auto-reset")
+    p.add_argument("--variants", action="store_true", help="only bare physics of model/precision variants")
     p.add_argument("--out", default=None)
     a = p.parse_args()
+    if a.variants:
+        rows = bare_variants(4096 if not a.quick else 8, 100 if not a.quick else 5)
+        print(markdown_table(rows, ["envs", "fused_feet", "nbody", "precision", "bare_physics_steps_per_s"]))
+        write_json(a.out, {"machine": machine(), "rows": rows})
+        return
     if a.quick:
         a.envs, a.steps = [8], 5
     rows = []
