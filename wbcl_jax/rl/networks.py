@@ -17,6 +17,8 @@ import dataclasses
 from typing import Any, Sequence
 
 import flax.linen as nn
+from numpy import expm1 as np_expm1
+from numpy import log as np_log
 import jax
 import jax.numpy as jnp
 from brax.training import distribution
@@ -83,6 +85,10 @@ class NetworkConfig:
     # 'tanh_normal' (Brax's default, actions bounded to [-1, 1] before the env's 0.5 scale) or 'normal'.
     action_distribution: str = "tanh_normal"
     policy_init_scale: float = 0.01
+    # Initial action std (pre-squash): the std logits are offset so softplus gives this at init.
+    # Smaller than Brax's implicit ~0.69 because jerky exploration is what Table II's joint-motion
+    # and jerk penalties punish hardest.
+    init_std: float = 0.5
 
     def __post_init__(self):
         if self.method not in ("wbcl", "rma", "e2e"):
@@ -192,7 +198,14 @@ class Networks:
             parts.append(z)
         if self.cfg.uses_estimator:
             parts.append(jax.lax.stop_gradient(e_hat))
-        return self.pi_b.apply(policy_params["pi_b"], jnp.concatenate(parts, axis=-1))
+        logits = self.pi_b.apply(policy_params["pi_b"], jnp.concatenate(parts, axis=-1))
+        return logits + self._std_offset
+
+    @property
+    def _std_offset(self):
+        # Zeros on the means, softplus^-1(init_std) - softplus^-1(softplus(0)) on the std logits.
+        off = float(np_log(np_expm1(self.cfg.init_std))) - float(np_log(np_expm1(np_log(2.0))))
+        return jnp.concatenate([jnp.zeros(ACTION_SIZE), jnp.full(ACTION_SIZE, off)])
 
     def teacher_logits(self, norm, policy_params, obs):
         z = self.latent(norm, policy_params, obs) if self.cfg.uses_latent else None

@@ -208,6 +208,12 @@ class Trainer:
         def pmean(x):
             return jax.lax.pmean(x, axis_name) if axis_name else x
 
+        def preduce(m):  # Brax's loss metrics: means, plus a few maxima/minima over the batch
+            if not axis_name:
+                return m
+            return {k: (jax.lax.pmax(v, axis_name) if "_max_" in k else jax.lax.pmin(v, axis_name)
+                        if "_min_" in k else jax.lax.pmean(v, axis_name)) for k, v in m.items()}
+
         dev = jax.lax.axis_index(axis_name) if axis_name else 0
         env_ids = jnp.arange(E) + dev * E  # global env index: per-env keys independent of the device split
 
@@ -272,7 +278,7 @@ class Trainer:
             key, k_loss = jax.random.split(key)
             ppo_params = losses.PPONetworkParams(policy=params["policy"], value=params["value"])
             (_, m), ppo_params, ppo_os = ppo_update(ppo_params, norm, mb, k_loss, optimizer_state=opt_state["ppo"])
-            m = {k: pmean(v) for k, v in m.items()}
+            m = preduce(m)
             lr = ppo_os[1].hyperparams["learning_rate"]
             if pc.desired_kl > 0:  # legged_gym's adaptive rule, on the KL of this minibatch
                 lr = jnp.where(m["kl_mean"] > 2 * pc.desired_kl, lr / 1.5,
