@@ -1,0 +1,200 @@
+"""Whole-body follower cost: batched (GPU, 4096 envs) beside the physics it controls, and
+single-robot latency on the CPU (the 500 Hz deployment loop).
+
+    python benchmarks/bench_follower.py                 # batched at 4096 envs + single robot
+    python benchmarks/bench_follower.py --quick         # small CPU run
+    python benchmarks/bench_follower.py --out bench.json --stack deployment --no-eliminate
+
+Batched rows, per control step (one follower call = assembly + HQP solve, then 4 physics
+substeps of 0.005 s with the torques held), timed in the same run: "follower", "physics x4",
+"control step" (both, one jit). Single-robot rows: the follower core on terms from MuJoCo's C
+engine (the deployment path: terms_mujoco + one jitted solve), and the whole MJX follower
+call for one env.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from wbcl_jax import dynamics as dyn
+from wbcl_jax.follower.base import FollowerInput
+from wbcl_jax.follower.config import DEPLOYMENT_CONFIG, TRAINING_CONFIG
+from wbcl_jax.follower.wbc import WholeBodyFollower
+from wbcl_jax.robot import load_model, robot_spec
+
+
+def timeit(fn, reps, warm=2):
+    for _ in range(warm):
+        jax.block_until_ready(fn())
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def standing_data(m, spec, n, seed=0):
+    rng = np.random.default_rng(seed)
+    d = mujoco.MjData(m)
+    d.qpos[spec.qpos_adr] = spec.default_pose
+    mujoco.mj_kinematics(m, d)
+    d.qpos[2] -= d.site_xpos[spec.foot_site_ids][:, 2].min() - spec.foot_radius
+    mujoco.mj_forward(m, d)
+    dx = mjx.put_data(m, d)
+    noise = jnp.asarray(0.05 * rng.standard_normal((n, 18)), jnp.float32)
+    qpos = jnp.broadcast_to(dx.qpos, (n,) + dx.qpos.shape).at[:, 7:].add(noise)
+    return jax.vmap(lambda q: dx.replace(qpos=q))(qpos)
+
+
+def make_inputs(spec, wbc, n, seed=1):
+    rng = np.random.default_rng(seed)
+    tgt = spec.default_pose + 0.3 * rng.uniform(-1, 1, (n, 18))
+    return FollowerInput(target=jnp.asarray(tgt, jnp.float32), kp=jnp.full((n, 18), wbc.kp, jnp.float32),
+                         kd=jnp.full((n, 18), wbc.kd, jnp.float32), contact=jnp.ones((n, 6), jnp.float32),
+                         friction=jnp.full((n,), 0.8, jnp.float32))
+
+
+def bench_batched(m, spec, wbc, n, reps):
+    mx = mjx.put_model(m)
+    dx = standing_data(m, spec, n)
+    inp = make_inputs(spec, wbc, n)
+    fs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), wbc.init_state())
+
+    follower = jax.jit(jax.vmap(lambda d, i, s: wbc(mx, d, i, s)))
+
+    def phys1(d, tau):
+        d = d.replace(ctrl=tau)
+        for _ in range(4):
+            d = mjx.step(mx, d)
+        return d
+
+    physics = jax.jit(jax.vmap(phys1))
+
+    def ctrl1(d, i, s):
+        tau, s = wbc(mx, d, i, s)
+        return phys1(d, tau), s
+
+    control = jax.jit(jax.vmap(ctrl1))
+    tau0 = jnp.zeros((n, 18), jnp.float32)
+    t0 = time.perf_counter()
+    jax.block_until_ready(follower(dx, inp, fs))
+    c_f = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(physics(dx, tau0))
+    c_p = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(control(dx, inp, fs))
+    c_c = time.perf_counter() - t0
+    tf = timeit(lambda: follower(dx, inp, fs), reps)
+    tp = timeit(lambda: physics(dx, tau0), reps)
+    tc = timeit(lambda: control(dx, inp, fs), reps)
+    _, st = follower(dx, inp, fs)
+    return dict(envs=n, follower_ms=tf * 1e3, physics4_ms=tp * 1e3, control_step_ms=tc * 1e3,
+                follower_over_physics=tf / tp, compile_s=dict(follower=c_f, physics=c_p, control=c_c),
+                fallbacks=int(np.asarray(st.info.fallbacks).sum()),
+                mean_iterations=float(np.asarray(st.info.iterations).mean()),
+                status_counts=np.bincount(np.asarray(st.info.status), minlength=3).tolist())
+
+
+def bench_single(m, spec, wbc, reps):
+    d = mujoco.MjData(m)
+    d.qpos[spec.qpos_adr] = spec.default_pose
+    mujoco.mj_kinematics(m, d)
+    d.qpos[2] -= d.site_xpos[spec.foot_site_ids][:, 2].min() - spec.foot_radius
+    mujoco.mj_forward(m, d)
+    inp = jax.tree_util.tree_map(lambda a: a[0], make_inputs(spec, wbc, 1))
+    core = jax.jit(wbc.solve_terms)
+    to32 = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), t)
+    state = wbc.init_state()
+    terms = to32(dyn.terms_mujoco(m, d, spec))
+    jax.block_until_ready(core(terms, inp, state))
+    out = {}
+    # C-engine terms alone
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        dyn.terms_mujoco(m, d, spec)
+        ts.append(time.perf_counter() - t0)
+    out["c_terms_ms"] = statistics.median(ts) * 1e3
+    # jitted core (assembly + HQP) on those terms, warm-started like the 500 Hz loop
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        tau, state, _ = core(terms, inp, state)
+        jax.block_until_ready(tau)
+        ts.append(time.perf_counter() - t0)
+    out["core_ms"] = statistics.median(ts) * 1e3
+    # full deployment step: C terms + transfer + core
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        tau, state, _ = core(to32(dyn.terms_mujoco(m, d, spec)), inp, state)
+        np.asarray(tau)
+        ts.append(time.perf_counter() - t0)
+    out["deploy_step_ms"] = statistics.median(ts) * 1e3
+    # the MJX follower for one env
+    mx = mjx.put_model(m)
+    dx = mjx.put_data(m, d)
+    f1 = jax.jit(lambda d_, i, s: wbc(mx, d_, i, s))
+    s0 = wbc.init_state()
+    out["mjx_follower_ms"] = timeit(lambda: f1(dx, inp, s0), reps) * 1e3
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--envs", type=int, default=4096)
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--stack", choices=["training", "deployment"], default="training")
+    ap.add_argument("--no-eliminate", action="store_true", help="solve the 60-variable problem with T1 inside")
+    ap.add_argument("--quick", action="store_true", help="2 envs, few reps (CPU smoke run)")
+    ap.add_argument("--no-single", action="store_true")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    if a.quick:
+        a.envs, a.reps = 2, 5
+    m = load_model("flat")
+    spec = robot_spec(m)
+    base = TRAINING_CONFIG if a.stack == "training" else dataclasses.replace(DEPLOYMENT_CONFIG, control_dt=0.02)
+    cfg = dataclasses.replace(base, eliminate_dynamics=not a.no_eliminate)
+    wbc = WholeBodyFollower(spec, cfg)
+    dev = jax.devices()[0]
+    res = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
+               machine=platform.processor() or platform.machine(), stack=a.stack,
+               eliminate=not a.no_eliminate, qp_levels=[list(l) for l in wbc.qp_levels])
+    res["batched"] = bench_batched(m, spec, wbc, a.envs, a.reps)
+    if not a.no_single:
+        res["single"] = bench_single(m, spec, wbc, max(a.reps, 50))
+    b = res["batched"]
+    print(f"\n| {res['device']} | stack {a.stack} | eliminate {res['eliminate']} | envs {b['envs']} |")
+    print("| --- | --- |")
+    print(f"| follower (assembly + HQP) per control step | {b['follower_ms']:.3f} ms |")
+    print(f"| physics, 4 substeps | {b['physics4_ms']:.3f} ms |")
+    print(f"| control step (both, one jit) | {b['control_step_ms']:.3f} ms |")
+    print(f"| follower / physics | {b['follower_over_physics']:.2f} |")
+    print(f"| mean active-set iterations, status counts | {b['mean_iterations']:.1f}, {b['status_counts']} |")
+    if "single" in res:
+        s = res["single"]
+        print(f"| single robot: C-engine terms | {s['c_terms_ms']:.3f} ms |")
+        print(f"| single robot: jitted core (assembly + HQP) | {s['core_ms']:.3f} ms |")
+        print(f"| single robot: deployment step (terms + core) | {s['deploy_step_ms']:.3f} ms |")
+        print(f"| single robot: MJX follower call | {s['mjx_follower_ms']:.3f} ms |")
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(res, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
