@@ -45,7 +45,7 @@ def parse(argv=None):
     p.add_argument("--precision", default=None, help="jax_default_matmul_precision (default: the config's)")
     p.add_argument("--no-walk", action="store_true", help="skip the time-to-walk run")
     p.add_argument("--walk-config", default="experiments/flat.json")
-    p.add_argument("--walk-follower", default=None, help="follower for the time-to-walk run (default: config's)")
+    p.add_argument("--walk-follower", default=None, help="follower for the time-to-walk run (default: the first of --followers)")
     p.add_argument("--walk-minutes", type=float, default=None, help="give up after this much training")
     p.add_argument("--eval-every", type=int, default=None, help="iterations between walking evaluations")
     p.add_argument("--eval-envs", type=int, default=None)
@@ -178,12 +178,13 @@ def main(argv=None):
         jax.config.update("jax_default_matmul_precision", cfg0.matmul_precision)
     results = {"device": str(jax.devices()[0]), "backend": jax.default_backend(), "jax": jax.__version__,
                "matmul_precision": cfg0.matmul_precision, "throughput": []}
-    for f in available_followers(args.followers.split(",")):
+    followers = available_followers(args.followers.split(","))
+    for f in followers:
         r = time_training(_cfg(args.config, args, follower=f), iters)
         results["throughput"].append(r)
         print(f"{f}: {r['env_steps_per_s']:.0f} env steps/s (compile {r['compile_s']:.1f} s)", file=sys.stderr)
     if not args.no_walk:
-        wcfg = _cfg(args.walk_config, args, follower=args.walk_follower)
+        wcfg = _cfg(args.walk_config, args, follower=args.walk_follower or (followers[0] if followers else None))
         minutes = args.walk_minutes or (0.5 if args.quick else 15)
         results["time_to_walk"] = time_to_walk(
             wcfg, minutes, args.eval_every or (2 if args.quick else 25), args.eval_envs or (8 if args.quick else 256),
