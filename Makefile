@@ -23,7 +23,7 @@ test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
 
 train: $(STAMP)
-	$(BIN)/python -m wbcl_jax.train --config $(CONFIG)
+	$(BIN)/python -m wbcl_jax.train --config $(CONFIG) --out runs/$(basename $(notdir $(CONFIG)))
 
 eval: $(STAMP)
 	$(BIN)/python -m wbcl_jax.eval --experiment all

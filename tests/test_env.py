@@ -144,7 +144,7 @@ def test_commands_respect_the_curriculum_range():
 # ---------------------------------------------------------------- rewards on known states
 def _terms(**kw):
     base = dict(cmd=jnp.array([0.5, 0.0, 0.2]), v_body=jnp.array([0.5, 0.0, 0.0]), w_body=jnp.array([0.0, 0.0, 0.2]),
-                qdd=jnp.zeros(18), qd=jnp.zeros(18), tau=jnp.zeros(18),
+                dqd=jnp.zeros(18), qd=jnp.zeros(18), tau=jnp.zeros(18),
                 actions=(jnp.zeros(18),) * 4, sigma=0.25)
     base.update(kw)
     return rewards.reward_terms(**base)
@@ -160,7 +160,7 @@ def test_tracking_terms():
 
 
 def test_penalty_terms():
-    t = _terms(qdd=jnp.full(18, 2.0), qd=jnp.full(18, 1.0), tau=jnp.full(18, 3.0),
+    t = _terms(dqd=jnp.full(18, 2.0), qd=jnp.full(18, 1.0), tau=jnp.full(18, 3.0),
                v_body=jnp.array([0.5, 0.0, 0.3]))
     assert float(t["joint_motion"]) == pytest.approx(-(18 * 4 + 18 * 1))
     assert float(t["energy"]) == pytest.approx(-18 * 9)

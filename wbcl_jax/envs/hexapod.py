@@ -291,9 +291,9 @@ class HexapodEnv(Env):
 
         quat, rot, v_body, w_body = self._base(data)
         qd = data.qvel[self.spec.dof_adr]
-        qdd = (qd - info["last_qvel"][self.spec.dof_adr]) / self.cfg.ctrl_dt
+        dqd = qd - info["last_qvel"][self.spec.dof_adr]  # qdd x dt, see rewards.reward_terms
         last = info["last_actions"]
-        terms = rewards_lib.reward_terms(cmd=info["command"], v_body=v_body, w_body=w_body, qdd=qdd, qd=qd,
+        terms = rewards_lib.reward_terms(cmd=info["command"], v_body=v_body, w_body=w_body, dqd=dqd, qd=qd,
                                          tau=tau, actions=(action, last[0], last[1], last[2]),
                                          sigma=self.cfg.tracking_sigma)
         reward = rewards_lib.total_reward(terms, self.cfg.reward_weights, self.cfg.ctrl_dt,

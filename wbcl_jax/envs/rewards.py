@@ -11,18 +11,21 @@ def tracking(err: jax.Array, sigma: float) -> jax.Array:
     return jnp.exp(-jnp.sum(jnp.square(err), axis=-1) / sigma)
 
 
-def reward_terms(*, cmd, v_body, w_body, qdd, qd, tau, actions, sigma) -> dict[str, jax.Array]:
-    """Raw (unweighted) terms. ``actions`` = (a_t, a_{t-1}, a_{t-2}, a_{t-3}).
+def reward_terms(*, cmd, v_body, w_body, dqd, qd, tau, actions, sigma) -> dict[str, jax.Array]:
+    """Raw (unweighted) terms. ``actions`` = (a_t, a_{t-1}, a_{t-2}, a_{t-3}); ``dqd`` = qd_t - qd_{t-1}.
 
-    Action rate is the first difference of actions and the whole-body acceleration rate their
-    third difference a_t - 3a_{t-1} + 3a_{t-2} - a_{t-3}, both per policy step (not divided by dt),
-    so the paper's weights stay O(1e-3).
+    Every rate is a difference per policy step, not divided by dt: the joint-motion term's
+    acceleration is the joint-velocity change over one policy step (qdd dt), the action rate the
+    first and the whole-body acceleration rate the third difference of actions
+    (a_t - 3a_{t-1} + 3a_{t-2} - a_{t-3}). Taken per second, |qdd|^2 alone is ~1e6 while walking
+    and the paper's weight 0.001 dt would bury the tracking terms (max 0.18 a step) by two orders of
+    magnitude; per step, every Table II weight keeps its printed value.
     """
     a0, a1, a2, a3 = actions
     return {
         "tracking_lin_vel": tracking(cmd[:2] - v_body[:2], sigma),
         "tracking_ang_vel": tracking(cmd[2:3] - w_body[2:3], sigma),
-        "joint_motion": -(jnp.sum(jnp.square(qdd)) + jnp.sum(jnp.square(qd))),
+        "joint_motion": -(jnp.sum(jnp.square(dqd)) + jnp.sum(jnp.square(qd))),
         "energy": -jnp.sum(jnp.square(tau)),
         "lin_vel_z": -jnp.square(v_body[2]),
         "action_rate": -jnp.sum(jnp.square(a0 - a1)),
