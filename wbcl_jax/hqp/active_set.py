@@ -32,6 +32,7 @@ STATUS_NUMERICAL = 2
 
 
 class LevelParams(NamedTuple):
+    perturb: float    # relative relaxation of frozen bounds (anti-degeneracy, see cascade.py)
     max_iter: int
     tol: float        # stationarity: predicted decrease <= tol^2 (1 + initial objective)
     reg: float        # proximal weight relative to the level's scale
@@ -92,6 +93,7 @@ class LevelState(NamedTuple):
     done: jnp.ndarray
     status: jnp.ndarray
     stall: jnp.ndarray
+    degen: jnp.ndarray
 
 
 def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=None):
@@ -171,8 +173,9 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         floor = rounding(x, phi)
         stationary = (dec <= params.tol ** 2 * phi + u * floor) | st.stall
         lam_m = jnp.where(occ, lam, jnp.inf)
+        neg = lam_m < -params.lam_tol * (1.0 + jnp.linalg.norm(g))
         j_drop = jnp.argmin(lam_m)
-        drop = stationary & (lam_m[j_drop] < -params.lam_tol * (1.0 + jnp.linalg.norm(g)))
+        drop = stationary & neg[j_drop]
 
         # Ratio test over hard rows outside the working set.
         pn = jnp.linalg.norm(p)
@@ -197,10 +200,11 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         full = step & blocked & ~free[j_free]          # more active rows than slots: cannot happen in exact arithmetic
         done = ~finite | (stationary & ~drop) | full
         status = jnp.where(~finite | full, STATUS_NUMERICAL, st.status)
-        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop)
+        degen = jnp.where(step, blocked & (t <= 0), st.degen)
+        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop, degen)
 
     st = LevelState(x, slots, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), jnp.int32),
-                    jnp.zeros((), bool))
+                    jnp.zeros((), bool), jnp.zeros((), bool))
     st = jax.lax.while_loop(cond, body, st)
     status = jnp.where(st.done, st.status, STATUS_MAX_ITER)
     return st.x, st.slots, st.it, status

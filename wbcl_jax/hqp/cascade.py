@@ -51,9 +51,10 @@ def default_params(dtype, nx: int, max_iter=None, tol=None, reg=None, rank_tol=N
     """Tolerances by precision. float64: close to the exact lexicographic optimum; float32: the
     proximal weight must stay well above rounding (normal equations square the condition)."""
     f64 = jnp.dtype(dtype) == jnp.float64
-    d = dict(tol=1e-9, reg=1e-12, dep=1e-9, lam=1e-9, rank=1e-9) if f64 else \
-        dict(tol=1e-4, reg=1e-6, dep=1e-5, lam=1e-4, rank=1e-3)
+    d = dict(tol=1e-9, reg=1e-12, dep=1e-9, lam=1e-9, rank=1e-9, perturb=1e-11) if f64 else \
+        dict(tol=1e-4, reg=1e-6, dep=1e-4, lam=1e-4, rank=1e-3, perturb=1e-6)
     p = LevelParams(
+        perturb=d["perturb"],
         max_iter=int(max_iter if max_iter is not None else 3 * nx + 10),
         tol=float(tol if tol is not None else d["tol"]),
         reg=float(reg if reg is not None else d["reg"]),
@@ -134,7 +135,13 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
         x, slots, it, st = solve_level(x, N, G, h, hmask, slots, Ak, bk, Dk, fk, params, lw)
         # Freeze: this level's rows become hard, relaxed by their optimal slacks.
         vk = jnp.maximum(Dk @ x - fk, 0.0)
-        hk = jnp.where(hok, (fk + vk) / jnp.where(dnk > 0, dnk, 1.0), 0.0)
+        hk = (fk + vk) / jnp.where(dnk > 0, dnk, 1.0)
+        # Anti-degeneracy: relax each frozen bound by a tiny, row-dependent amount (far below the
+        # tolerances), so that a vertex where more rows are tight than there are free directions
+        # (duplicated rows, several levels' slacks frozen at one point) splits into nearby regular
+        # vertices instead of making the active set cycle through zero-length steps.
+        jitter = 0.5 + jnp.mod(0.6180339887 * (k * mi + jnp.arange(mi) + 1.0), 1.0)
+        hk = jnp.where(hok, hk + params.perturb * (1.0 + jnp.abs(hk)) * jitter.astype(dtype), 0.0)
         h = jax.lax.dynamic_update_slice(h, hk, (k * mi,))
         hmask = jax.lax.dynamic_update_slice(hmask, hok, (k * mi,))
         Q, rank, _ = append_rows(Q, rank, Ak, emk, rank_tol)

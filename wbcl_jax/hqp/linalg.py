@@ -60,13 +60,22 @@ def eqp_step(H, g, N, C, occ, dh, eps=0.0, sweeps=2):
     """
     nx = H.shape[0]
     eye = jnp.eye(nx, dtype=H.dtype)
+    ns = C.shape[0]
     Ct = (C * occ[:, None]) @ N
-    # A tiny diagonal keeps nearly dependent (but admitted) rows factorisable in float32.
-    gram = Ct @ Ct.T + jnp.diag(1.0 - occ) + 1e2 * jnp.finfo(H.dtype).eps * jnp.eye(C.shape[0], dtype=H.dtype)
+    # Orthonormal basis of the working rows by CholeskyQR2: Ct^T = U (L L2)^T with U orthonormal.
+    # The second pass restores orthogonality lost to the Gram's squared condition number, which
+    # float32 needs when working rows are nearly dependent.
+    tiny_reg = 1e2 * jnp.finfo(H.dtype).eps * jnp.eye(ns, dtype=H.dtype)
+    gram = Ct @ Ct.T + jnp.diag(1.0 - occ) + tiny_reg
     Lg = jnp.linalg.cholesky(gram)
-    GCt = cho_solve(Lg, Ct)                      # Gram^{-1} Ct, (ns, nx)
-    P = N - Ct.T @ GCt
+    U1 = solve_triangular(Lg, Ct, lower=True).T * occ[None, :]            # (nx, ns)
+    L2 = jnp.linalg.cholesky(U1.T @ U1 + jnp.diag(1.0 - occ) + tiny_reg)
+    U = solve_triangular(L2, U1.T, lower=True).T * occ[None, :]
+    P = N - U @ U.T
     P = 0.5 * (P + P.T)
+    R = Lg @ L2                                                            # Ct = R U^T on occupied slots
+    # Gram^{-1} Ct = R^{-T} U^T
+    GCt = solve_triangular(R, U.T, lower=True, trans=1)
     ph = GCt.T @ (dh * occ)                      # min-norm step onto the slot targets
     K = P @ H @ P + (eye - P)
     Lk = jnp.linalg.cholesky(K)

@@ -1,0 +1,392 @@
+"""Tests of the pure-JAX HQP cascade (wbcl_jax.hqp) against a float64 DAQP oracle
+(tests/hqp_reference.py) and known answers.
+
+Compile time dominates on CI's two cores, so every random hierarchy is padded to one of two
+fixed shapes (5 levels x 24 vars x 48 rows, and 5 x 60 x 120) and all go through one jitted,
+vmapped solve per (shape, dtype, warm/cold), in fixed-size chunks.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hqp_reference import reference_solve
+from wbcl_jax.hqp import HQPWarmStart, Task, solve
+
+SMALL = (5, 24, 48, 48)          # levels, vars, equality rows, inequality rows
+FULL = (5, 60, 120, 120)
+KINDS = ("feasible", "conflicting", "infeasible", "rank_deficient", "masked")
+N_SMALL_F64, N_FULL_F64 = 490, 10
+N_SMALL_F32, N_FULL_F32 = 200, 5
+
+
+def x64():
+    """float64 for a block only (other test files run float32); jax 0.10-0.12 spell it differently."""
+    if hasattr(jax, "enable_x64"):
+        return jax.enable_x64(True)
+    from jax.experimental import enable_x64  # pragma: no cover - older jax
+    return enable_x64()
+
+
+# ----------------------------------------------------------------------------- problems
+
+def random_hierarchy(rng, kind, cfg):
+    NL, NX, NE, NI = cfg
+    nx = int(rng.integers(2, NX + 1))
+    L = int(rng.integers(1, NL + 1))
+    xs = rng.normal(size=nx)
+    levels = []
+    for _ in range(L):
+        ne = int(rng.integers(0, min(NE, 2 * nx) + 1)) if rng.random() < 0.8 else 0
+        ni = int(rng.integers(0, NI + 1)) if rng.random() < 0.7 else 0
+        A = rng.normal(size=(ne, nx))
+        D = rng.normal(size=(ni, nx))
+        if kind == "rank_deficient":
+            r = int(rng.integers(1, max(2, nx // 3)))
+            if ne:
+                A = rng.normal(size=(ne, r)) @ rng.normal(size=(r, nx))
+            if ni > 2:
+                D[1::3] = D[0::3][: len(D[1::3])]      # duplicated rows
+                D[2::5] = 0.0                           # zero rows
+            if ne > 2:
+                A[1] = A[0]
+                A[-1] = 0.0
+        if kind == "feasible":
+            b = A @ xs
+            f = D @ xs + rng.uniform(0, 1, ni)
+        else:
+            b = rng.normal(size=ne) * 2
+            f = rng.normal(size=ni)
+        if kind == "infeasible" and ni >= 2:
+            D[1] = -D[0]                                # d x <= -1 - r and -d x <= -1
+            f[0] = -1.0 - rng.random()
+            f[1] = -1.0
+        em = np.ones(ne, bool)
+        im = np.ones(ni, bool)
+        if kind == "masked":
+            em = rng.random(ne) < 0.6
+            im = rng.random(ni) < 0.6
+            if rng.random() < 0.3:
+                em[:] = False
+                im[:] = False
+        levels.append((A, b, D, f, em, im))
+    return nx, levels
+
+
+def pad(nx, levels, cfg):
+    NL, NX, NE, NI = cfg
+    A = np.zeros((NL, NE, NX)); b = np.zeros((NL, NE)); D = np.zeros((NL, NI, NX)); f = np.zeros((NL, NI))
+    em = np.zeros((NL, NE), bool); im = np.zeros((NL, NI), bool)
+    for k, (Ak, bk, Dk, fk, emk, imk) in enumerate(levels):
+        A[k, : len(bk), :nx] = Ak; b[k, : len(bk)] = bk; D[k, : len(fk), :nx] = Dk; f[k, : len(fk)] = fk
+        em[k, : len(bk)] = emk; im[k, : len(fk)] = imk
+    return A, b, D, f, em, im
+
+
+def ref_levels(levels):
+    return [(A[em], b[em], D[im], f[im]) for A, b, D, f, em, im in levels]
+
+
+def make_set(seed, n, cfg):
+    rng = np.random.default_rng(seed)
+    return [random_hierarchy(rng, KINDS[i % len(KINDS)], cfg) for i in range(n)]
+
+
+# ----------------------------------------------------------------------------- batched solve
+
+def _one(A, b, D, f, em, im, warm=None):
+    tasks = [Task(A[k], b[k], D[k], f[k], em[k], im[k]) for k in range(A.shape[0])]
+    return solve(tasks, warm_start=warm)
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(warm: bool, dtype: str):
+    del dtype  # part of the cache key: one compiled function per precision
+    if warm:
+        def warm_one(A, b, D, f, em, im, wa, wv):
+            ws = HQPWarmStart(tuple(wa[k] for k in range(wa.shape[0])), tuple(wv[k] for k in range(wv.shape[0])))
+            return _one(A, b, D, f, em, im, ws)
+        return jax.jit(jax.vmap(warm_one))
+    return jax.jit(jax.vmap(_one))
+
+
+def solve_batch(padded, dtype, warm=None):
+    """padded: list of pad() tuples. warm: None or (wa, wv) arrays (n, NL, NI). Returns numpy pytree.
+    Chunks are small for the big shape: under vmap a while_loop runs as long as its slowest member."""
+    npdt = np.float64 if dtype == "f64" else np.float32
+    n = len(padded)
+    CHUNK = 40 if padded[0][0].shape[-1] <= SMALL[1] else 5
+    outs = []
+    ctx = x64() if dtype == "f64" else contextlib.nullcontext()
+    with ctx:
+        for s in range(0, n, CHUNK):
+            idx = list(range(s, min(s + CHUNK, n)))
+            idx += [idx[-1]] * (CHUNK - len(idx))             # fixed chunk shape: one compile
+            args = [np.stack([padded[i][j] for i in idx]) for j in range(6)]
+            args = [a.astype(npdt) if a.dtype != bool else a for a in args]
+            if warm is None:
+                r = _batched(False, dtype)(*args)
+            else:
+                wa = np.stack([warm[0][i] for i in idx]); wv = np.stack([warm[1][i] for i in idx])
+                r = _batched(True, dtype)(*args, wa, wv)
+            r = jax.tree_util.tree_map(np.asarray, r)
+            m = min(CHUNK, n - s)
+            outs.append(jax.tree_util.tree_map(lambda a: a[:m], r))
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=0), *outs)
+
+
+def level_norms(res, i, levels):
+    """sqrt(|w_k|^2 + |v_k|^2) per real level of problem i."""
+    out = []
+    for k, (A, b, D, f, em, im) in enumerate(levels):
+        w = res.w[k][i][: len(b)]
+        v = res.v[k][i][: len(f)]
+        out.append(float(np.sqrt(np.sum(w.astype(float) ** 2) + np.sum(v.astype(float) ** 2))))
+    return np.array(out)
+
+
+def ref_norms(ref):
+    return np.array([np.sqrt(np.sum(w ** 2) + np.sum(v ** 2)) for w, v in zip(ref["w"], ref["v"])])
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="session")
+def problems():
+    small = make_set(1, N_SMALL_F64, SMALL)
+    full = make_set(2, N_FULL_F64, FULL)
+    return dict(small=small, full=full)
+
+
+@pytest.fixture(scope="session")
+def references(problems):
+    return {key: [reference_solve(ref_levels(lv)) for _, lv in probs] for key, probs in problems.items()}
+
+
+@pytest.fixture(scope="session")
+def padded(problems):
+    return dict(small=[pad(nx, lv, SMALL) for nx, lv in problems["small"]],
+                full=[pad(nx, lv, FULL) for nx, lv in problems["full"]])
+
+
+@pytest.fixture(scope="session")
+def results_f64(padded):
+    return {key: solve_batch(p, "f64") for key, p in padded.items()}
+
+
+@pytest.fixture(scope="session")
+def results_f32(padded):
+    return dict(small=solve_batch(padded["small"][:N_SMALL_F32], "f32"),
+                full=solve_batch(padded["full"][:N_FULL_F32], "f32"))
+
+
+# ----------------------------------------------------------------------------- reference agreement
+
+def _agreement(problems, references, results, key, n, rtol):
+    bad = []
+    for i in range(n):
+        nx, lv = problems[key][i]
+        ours = level_norms(results[key], i, lv)
+        ref = ref_norms(references[key][i])
+        err = np.abs(ours - ref) / (1.0 + ref)
+        if np.any(err > rtol) or not np.all(np.isfinite(ours)):
+            bad.append((key, i, KINDS[i % 5], ours.round(9).tolist(), ref.round(9).tolist()))
+    return bad
+
+
+def test_reference_count_and_coverage(problems):
+    n = len(problems["small"]) + len(problems["full"])
+    assert n >= 500
+    levels = [len(lv) for _, lv in problems["small"] + problems["full"]]
+    assert set(levels) == {1, 2, 3, 4, 5}
+    assert max(nx for nx, _ in problems["full"]) >= 55
+    assert max(len(f) for _, lv in problems["full"] for (_, _, _, f, _, _) in lv) >= 100
+
+
+def test_slack_norms_match_reference_f64(problems, references, results_f64):
+    bad = _agreement(problems, references, results_f64, "small", N_SMALL_F64, 1e-6)
+    bad += _agreement(problems, references, results_f64, "full", N_FULL_F64, 1e-6)
+    assert not bad, bad[:5]
+
+
+def test_slack_norms_match_reference_f32(problems, references, results_f32):
+    bad = _agreement(problems, references, results_f32, "small", N_SMALL_F32, 1e-3)
+    bad += _agreement(problems, references, results_f32, "full", N_FULL_F32, 1e-3)
+    assert not bad, bad[:5]
+
+
+def test_status_ok_and_finite(results_f64, results_f32):
+    for res in list(results_f64.values()) + list(results_f32.values()):
+        assert np.all(np.isfinite(res.x))
+        assert all(np.all(np.isfinite(w)) for w in res.w) and all(np.all(np.isfinite(v)) for v in res.v)
+    assert np.all(results_f64["small"].status == 0) and np.all(results_f64["full"].status == 0)
+    # float32 may hit the iteration bound on a rare ill-conditioned level (still accurate above).
+    assert np.mean(results_f32["small"].status == 0) >= 0.97
+
+
+def test_x_matches_reference_min_norm_f64(problems, references, results_f64):
+    # With the final minimum-norm level x itself is unique, so it must match too.
+    for key in ("small", "full"):
+        for i, (nx, lv) in enumerate(problems[key]):
+            xr = references[key][i]["x"]
+            x = results_f64[key].x[i]
+            assert np.max(np.abs(x[:nx] - xr)) <= 1e-4 * (1 + np.max(np.abs(xr))), (key, i)
+            assert np.all(x[nx:] == 0.0)
+
+
+def test_kkt_residuals_f64(problems, results_f64):
+    """At the returned x every level k is optimal for its own problem: the gradient of
+    1/2 |A_k x - b_k|^2 + 1/2 |v_k|^2 is balanced by the higher equality rows (free multipliers)
+    and the higher inequality rows tight at their frozen bound (non-negative multipliers)."""
+    from scipy.optimize import nnls
+    worst = 0.0
+    for i, (nx, lv) in enumerate(problems["small"][:120]):
+        x = results_f64["small"].x[i][:nx]
+        E, G = np.zeros((0, nx)), np.zeros((0, nx))
+        for A, b, D, f, em, im in lv:
+            A, b, D, f = A[em], b[em], D[im], f[im]
+            s = D @ x - f
+            g = A.T @ (A @ x - b) + D.T @ np.maximum(s, 0.0)
+            if len(g):
+                tight = np.zeros((0, nx)) if len(G) == 0 else G[np.abs(G @ x - Gh) <= 1e-7 * (1 + np.abs(Gh))]
+                M = np.vstack([E, -E, tight]).T                     # g + M mu = 0, mu >= 0
+                if M.shape[1]:
+                    mu, res = nnls(-M, g, maxiter=50 * M.shape[1])
+                else:
+                    res = np.linalg.norm(g)
+                rel = res / (1.0 + np.linalg.norm(A.T @ b) + np.linalg.norm(A.T @ A @ x) + np.linalg.norm(D) * (1 + np.linalg.norm(x)))
+                worst = max(worst, rel)
+            E = np.vstack([E, A])
+            Gh = np.concatenate([Gh, np.maximum(f, D @ x)]) if len(G) else np.maximum(f, D @ x)
+            G = np.vstack([G, D])
+    assert worst <= 1e-7, worst
+
+
+# ----------------------------------------------------------------------------- properties
+
+def test_vmap_equals_python_loop(padded, results_f64):
+    one = jax.jit(_one)
+    with x64():
+        for i in range(6):
+            r = jax.tree_util.tree_map(np.asarray, one(*[jnp.asarray(a) for a in padded["small"][i]]))
+            np.testing.assert_allclose(r.x, results_f64["small"].x[i], rtol=1e-9, atol=1e-9)
+            for k in range(SMALL[0]):
+                np.testing.assert_allclose(r.w[k], results_f64["small"].w[k][i], rtol=1e-9, atol=1e-9)
+                np.testing.assert_allclose(r.v[k], results_f64["small"].v[k][i], rtol=1e-9, atol=1e-9)
+
+
+def test_warm_start_equals_cold_start(padded, results_f64):
+    """Warm-start a slightly perturbed copy of each problem (the next control step) from the
+    solution of the original: same answer as solving it cold, in fewer iterations."""
+    n = 120
+    rng = np.random.default_rng(7)
+    pert = []
+    for A, b, D, f, em, im in padded["small"][:n]:
+        pert.append((A, b + 1e-3 * rng.normal(size=b.shape) * (b != 0), D, f + 1e-3 * rng.normal(size=f.shape) * (f != 0), em, im))
+    r0 = results_f64["small"]
+    wa = np.stack([np.stack([r0.active[k][i] for k in range(SMALL[0])]) for i in range(n)])
+    wv = np.stack([np.stack([r0.v[k][i] > 0 for k in range(SMALL[0])]) for i in range(n)])
+    cold = solve_batch(pert, "f64")
+    warm = solve_batch(pert, "f64", warm=(wa, wv))
+    scale = 1 + np.abs(cold.x).max(axis=1, keepdims=True)
+    assert np.max(np.abs(warm.x - cold.x) / scale) <= 1e-5
+    for k in range(SMALL[0]):
+        nc = np.sqrt((cold.w[k] ** 2).sum(1) + (cold.v[k] ** 2).sum(1))
+        nw = np.sqrt((warm.w[k] ** 2).sum(1) + (warm.v[k] ** 2).sum(1))
+        assert np.max(np.abs(nc - nw) / (1 + nc)) <= 1e-7
+    assert np.all(warm.status == 0)
+    it_cold = cold.iterations.sum(1) + cold.final_iterations
+    it_warm = warm.iterations.sum(1) + warm.final_iterations
+    assert it_warm.mean() < 0.8 * it_cold.mean(), (it_warm.mean(), it_cold.mean())
+
+
+def test_lower_levels_never_degrade_higher(problems, padded, results_f64):
+    """Truncating the stack after level k (masking the levels below) leaves levels <= k unchanged."""
+    n = 40
+    trunc, meta = [], []
+    for i in range(n):
+        nx, lv = problems["small"][i]
+        for k in range(len(lv) - 1):
+            A, b, D, f, em, im = (a.copy() for a in padded["small"][i])
+            em[k + 1:] = False
+            im[k + 1:] = False
+            trunc.append((A, b, D, f, em, im)); meta.append((i, k))
+    rt = solve_batch(trunc, "f64")
+    for j, (i, k) in enumerate(meta):
+        lv = problems["small"][i][1]
+        full = level_norms(results_f64["small"], i, lv)[: k + 1]
+        part = level_norms(rt, j, lv)[: k + 1]
+        assert np.all(full <= part * (1 + 1e-7) + 1e-7), (i, k, full, part)
+        assert np.allclose(full, part, rtol=1e-6, atol=1e-7)
+
+
+# ----------------------------------------------------------------------------- known answers
+
+def test_equality_stack_is_recursive_pseudo_inverse():
+    rng = np.random.default_rng(3)
+    nx = 12
+    with x64():
+        for trial in range(3):
+            levels = [(rng.normal(size=(m, nx)), rng.normal(size=m)) for m in (4, 5, 6)]
+            levels[1][0][2] = levels[0][0][0]                  # a row already fixed above
+            x, N = np.zeros(nx), np.eye(nx)
+            for A, b in levels:
+                AN = A @ N
+                x = x + np.linalg.pinv(AN, rcond=1e-10) @ (b - A @ x)
+                N = N - np.linalg.pinv(AN, rcond=1e-10) @ AN
+            z = jnp.zeros((0, nx))
+            r = jax.jit(solve)([Task(jnp.asarray(A), jnp.asarray(b), z, jnp.zeros(0)) for A, b in levels])
+            np.testing.assert_allclose(np.asarray(r.x), x, atol=1e-8)
+            assert int(r.status) == 0 and int(r.rank) == nx
+
+
+def test_box_above_target_is_clipped_target():
+    rng = np.random.default_rng(4)
+    nx = 9
+    lo, hi = -rng.uniform(0.1, 1, nx), rng.uniform(0.1, 1, nx)
+    box = Task(jnp.zeros((0, nx)), jnp.zeros(0), jnp.vstack([jnp.eye(nx), -jnp.eye(nx)]), jnp.concatenate([hi, -lo]))
+    fn = jax.jit(lambda t, tgt: solve([box, Task(jnp.eye(nx), tgt, jnp.zeros((0, nx)), jnp.zeros(0))]))
+    for _ in range(3):
+        target = 2 * rng.normal(size=nx)
+        r = fn(box, jnp.asarray(target, jnp.float32))
+        np.testing.assert_allclose(np.asarray(r.x), np.clip(target, lo, hi), atol=2e-5)
+        assert np.asarray(r.v[0]).max() <= 1e-5                # the box is never relaxed
+        assert r.x.dtype == jnp.float32
+
+
+def test_infeasible_box_gives_least_violation_no_nan():
+    # x <= -1 and -x <= -1 (x >= 1): the least-violation point is 0 with both slacks 1.
+    D = jnp.array([[1.0], [-1.0]])
+    f = jnp.array([-1.0, -1.0])
+    r = jax.jit(solve)([Task(jnp.zeros((0, 1)), jnp.zeros(0), D, f), Task(jnp.ones((1, 1)), jnp.array([5.0]), jnp.zeros((0, 1)), jnp.zeros(0))])
+    assert np.all(np.isfinite(np.asarray(r.x)))
+    np.testing.assert_allclose(np.asarray(r.x), [0.0], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(r.v[0]), [1.0, 1.0], atol=1e-5)
+
+
+def test_iteration_bound_reports_status_and_keeps_feasibility(padded):
+    A, b, D, f, em, im = padded["small"][1]
+    tasks = [Task(*[jnp.asarray(a[k]) for a in (A, b, D, f, em, im)]) for k in range(SMALL[0])]
+    r = jax.jit(functools.partial(solve, max_iter=1))(tasks)
+    assert int(r.status) == 1
+    assert np.all(np.isfinite(np.asarray(r.x)))
+
+
+def test_masked_rows_equal_removed_rows():
+    rng = np.random.default_rng(5)
+    nx = 7
+    A, b = rng.normal(size=(5, nx)), rng.normal(size=5)
+    D, f = rng.normal(size=(8, nx)), rng.normal(size=8)
+    em = np.array([1, 0, 1, 1, 0], bool)
+    im = np.array([1, 1, 0, 1, 0, 1, 1, 0], bool)
+    t2 = Task(jnp.eye(nx), jnp.ones(nx), jnp.zeros((0, nx)), jnp.zeros(0))
+    r1 = solve([Task(A, b, D, f, em, im), t2])
+    r2 = solve([Task(A[em], b[em], D[im], f[im]), t2])
+    np.testing.assert_allclose(np.asarray(r1.x), np.asarray(r2.x), atol=1e-4)
+    assert np.all(np.asarray(r1.w[0])[~em] == 0) and np.all(np.asarray(r1.v[0])[~im] == 0)
