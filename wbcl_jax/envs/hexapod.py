@@ -39,7 +39,7 @@ EST_SIZE = 10
 METRIC_KEYS = (
     "tracking_lin_vel", "tracking_ang_vel", "joint_motion", "energy", "lin_vel_z", "action_rate",
     "action_jerk", "hazard_slip", "hazard_torque", "hazard_collision", "max_slip", "max_torque",
-    "terminated", "nonfinite", "terrain_level", "lin_vel_error", "follower_fallback",
+    "terminated", "nonfinite", "terrain_level", "lin_vel_error", "follower_fallback", "follower_iterations",
 )
 
 
@@ -281,9 +281,10 @@ class HexapodEnv(Env):
                                             length=self.solves_per_step)
         tau = taus[-1]
         tau_abs_max = jnp.max(jnp.abs(taus), axis=0)
-        fallback = jnp.zeros(())
-        if isinstance(fstate, dict) and "fallback" in fstate:
-            fallback = jnp.asarray(fstate["fallback"], jnp.float32)
+        # The whole-body follower reports PD fallbacks (solver failure, non-finite x) in its state.
+        finfo = getattr(fstate, "info", None)
+        fallback = jnp.asarray(getattr(finfo, "fallback", 0.0), jnp.float32)
+        solver_iters = jnp.asarray(getattr(finfo, "iterations", 0), jnp.float32)
 
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         data = jax.tree_util.tree_map(lambda x: jnp.where(finite, x, jnp.zeros_like(x)) if
@@ -339,7 +340,7 @@ class HexapodEnv(Env):
             "terminated": terminated.astype(jnp.float32), "nonfinite": (~finite).astype(jnp.float32),
             "terrain_level": info["terrain_level"].astype(jnp.float32),
             "lin_vel_error": jnp.linalg.norm(cmd[:2] - v_body[:2]),
-            "follower_fallback": fallback,
+            "follower_fallback": fallback, "follower_iterations": solver_iters,
         })
         metrics = {k: jnp.where(finite, v, 0.0) for k, v in metrics.items()}
         metrics["nonfinite"] = (~finite).astype(jnp.float32)
