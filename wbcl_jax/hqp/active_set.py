@@ -93,7 +93,6 @@ class LevelState(NamedTuple):
     done: jnp.ndarray
     status: jnp.ndarray
     stall: jnp.ndarray
-    degen: jnp.ndarray
 
 
 def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=None):
@@ -200,11 +199,10 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         full = step & blocked & ~free[j_free]          # more active rows than slots: cannot happen in exact arithmetic
         done = ~finite | (stationary & ~drop) | full
         status = jnp.where(~finite | full, STATUS_NUMERICAL, st.status)
-        degen = jnp.where(step, blocked & (t <= 0), st.degen)
-        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop, degen)
+        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop)
 
     st = LevelState(x, slots, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), jnp.int32),
-                    jnp.zeros((), bool), jnp.zeros((), bool))
+                    jnp.zeros((), bool))
     st = jax.lax.while_loop(cond, body, st)
     status = jnp.where(st.done, st.status, STATUS_MAX_ITER)
     return st.x, st.slots, st.it, status
