@@ -53,32 +53,42 @@ def bench(n_envs: int, scene: str, steps: int, auto_reset: bool = True) -> dict:
 
 def bare_variants(n_envs: int, steps: int) -> list[dict]:
     """Bare physics of model variants, to see what sets the physics cost: foot bodies fused into the
-    shanks (as MuJoCo's URDF import does) and the matmul precision."""
+    shanks (as MuJoCo's URDF import does), elliptic instead of pyramidal friction cones, joint-limit
+    constraints off, and the matmul precision."""
     import mujoco
 
     from wbcl_jax import robot
 
+    variants = [  # (fused feet, cone, joint limits, precision)
+        (False, "pyramidal", True, "highest"), (False, "pyramidal", True, "default"),
+        (True, "pyramidal", True, "highest"), (True, "elliptic", True, "highest"),
+        (True, "pyramidal", False, "highest"), (True, "elliptic", False, "default"),
+    ]
     rows = []
-    for fuse in (False, True):
+    for fuse, cone, limits, precision in variants:
         spec = mujoco.MjSpec.from_file(str(robot.scene_path("flat")))
-        if fuse:
-            spec.compiler.fusestatic = True
+        spec.compiler.fusestatic = fuse
+        if cone == "elliptic":
+            spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+        if not limits:
+            for j in spec.joints:
+                j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
         m = spec.compile()
         mx = mjx.put_model(m)
         d0 = mjx.make_data(mx).replace(qpos=jnp.asarray(m.qpos0).at[2].set(0.19))
         data = jax.vmap(lambda _: d0)(jnp.arange(n_envs))
-        for precision in ("highest", "default"):
-            @jax.jit
-            def physics(data, mx=mx):
-                def body(d, _):
-                    return jax.vmap(lambda x: mjx.step(mx, x))(d), None
-                return jax.lax.scan(body, data, None, length=steps)[0]
 
-            with jax.default_matmul_precision(precision):
-                t, c = timeit(physics, data, repeats=3)
-            rows.append({"envs": n_envs, "fused_feet": fuse, "nbody": m.nbody, "precision": precision,
-                         "bare_physics_steps_per_s": n_envs * steps / t, "compile_s": c})
-            print(rows[-1], flush=True)
+        @jax.jit
+        def physics(data, mx=mx):
+            def body(d, _):
+                return jax.vmap(lambda x: mjx.step(mx, x))(d), None
+            return jax.lax.scan(body, data, None, length=steps)[0]
+
+        with jax.default_matmul_precision(precision):
+            t, c = timeit(physics, data, repeats=3)
+        rows.append({"envs": n_envs, "fused_feet": fuse, "cone": cone, "joint_limits": limits, "nbody": m.nbody,
+                     "precision": precision, "bare_physics_steps_per_s": n_envs * steps / t, "compile_s": c})
+        print(rows[-1], flush=True)
     return rows
 
 
@@ -94,7 +104,8 @@ def main():
     a = p.parse_args()
     if a.variants:
         rows = bare_variants(4096 if not a.quick else 8, 100 if not a.quick else 5)
-        print(markdown_table(rows, ["envs", "fused_feet", "nbody", "precision", "bare_physics_steps_per_s"]))
+        print(markdown_table(rows, ["envs", "fused_feet", "cone", "joint_limits", "nbody", "precision",
+                                    "bare_physics_steps_per_s"]))
         write_json(a.out, {"machine": machine(), "rows": rows})
         return
     if a.quick:
