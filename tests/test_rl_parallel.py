@@ -19,6 +19,7 @@ SCRIPT = textwrap.dedent('''
     from brax.envs.base import State
     from wbcl_jax.rl import checkpoint, config as config_lib
     from wbcl_jax.rl.train import Trainer
+    from wbcl_jax.envs import HexapodEnv
     assert len(jax.devices()) == 2, jax.devices()
 
     @dataclasses.dataclass(frozen=True)
@@ -54,14 +55,7 @@ SCRIPT = textwrap.dedent('''
             hist = jnp.concatenate([s.obs["history"][1:], x[None]])
             m = {"tracking_lin_vel": jnp.exp(-jnp.mean(x ** 2)), "hazard_slip": jnp.zeros(())}
             return State(x, self._obs(x, hist, info), reward, trunc.astype(jnp.float32), m, info)
-        @staticmethod
-        def set_curriculum(state, cmd_progress=None, penalty_scale=None):
-            info = dict(state.info)
-            if cmd_progress is not None:
-                info["cmd_progress"] = jnp.full_like(info["cmd_progress"], cmd_progress)
-            if penalty_scale is not None:
-                info["penalty_scale"] = jnp.full_like(info["penalty_scale"], penalty_scale)
-            return state.replace(info=info)
+        set_curriculum = staticmethod(HexapodEnv.set_curriculum)  # the real env's hook
 
     cfg = config_lib.from_dict({"num_envs": 8, "unroll_length": 4,
         "networks": {"policy_layers": [32, 32], "value_layers": [32, 32], "tcn_channels": 8},
