@@ -44,6 +44,31 @@ class MLP(nn.Module):
         return nn.Dense(self.out, kernel_init=init, name="out")(x)
 
 
+class CausalConv(nn.Module):
+    """Dilated causal 1-D convolution over (..., T, C) written as shifted copies and one matmul.
+
+    Same function as ``nn.Conv(kernel_dilation=d, padding=[((k-1) d, 0)])``, but XLA's dilated
+    convolutions were the training step's bottleneck (CPU: 10 s of a 20 s iteration at k = 32;
+    GPU: the whole step ran at 16k env steps/s); a matmul over stacked taps is fast everywhere.
+    """
+
+    features: int
+    kernel: int
+    dilation: int
+
+    @nn.compact
+    def __call__(self, x):
+        t, c = x.shape[-2], x.shape[-1]
+        pad = (self.kernel - 1) * self.dilation
+        xp = jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(pad, 0), (0, 0)])
+        # tap j looks j * dilation steps back; taps ordered oldest first as in nn.Conv
+        taps = [xp[..., pad - (self.kernel - 1 - j) * self.dilation: pad - (self.kernel - 1 - j) * self.dilation + t, :]
+                for j in range(self.kernel)]
+        w = self.param("kernel", nn.initializers.lecun_normal(), (self.kernel, c, self.features))
+        b = self.param("bias", nn.initializers.zeros, (self.features,))
+        return jnp.einsum("...tkc,kcf->...tf", jnp.stack(taps, axis=-2), w) + b
+
+
 class TCN(nn.Module):
     """Temporal convolution over (..., T, F), oldest first: causal dilated residual blocks.
 
@@ -62,8 +87,7 @@ class TCN(nn.Module):
         dilation, field, i = 1, 1, 0
         while field < t:
             pad = (self.kernel - 1) * dilation  # left padding only: causal
-            y = nn.Conv(self.channels, (self.kernel,), kernel_dilation=(dilation,), padding=[(pad, 0)],
-                        name=f"conv_{i}")(h)
+            y = CausalConv(self.channels, self.kernel, dilation, name=f"conv_{i}")(h)
             h = h + nn.elu(y)
             field += pad
             dilation *= 2
