@@ -87,12 +87,18 @@ def make_solver(jax, warm):
     return jax.jit(jax.vmap(lambda lv: one(lv)))
 
 
-def timeit(fn, *args, reps=5):
+def timeit(fn, *args, reps=5, budget_s=5.0):
+    """Median of up to ``reps`` timed calls after one untimed call, stopping once ``budget_s`` is
+    spent (a slow configuration must not stall the whole run)."""
     import jax
-    out = fn(*args); jax.block_until_ready(out)
+    t0 = time.perf_counter(); out = fn(*args); jax.block_until_ready(out); first = time.perf_counter() - t0
     ts = []
+    spent = 0.0
     for _ in range(reps):
         t0 = time.perf_counter(); out = fn(*args); jax.block_until_ready(out); ts.append(time.perf_counter() - t0)
+        spent += ts[-1]
+        if spent + ts[-1] > budget_s:
+            break
     return float(np.median(ts)), out
 
 
@@ -138,24 +144,39 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--batches", default=None, help="comma-separated batch sizes")
+    ap.add_argument("--batches", default=None, help="comma-separated batch sizes (run small to large)")
+    ap.add_argument("--budget", type=float, default=45.0,
+                    help="seconds for the batched part: larger batches are skipped once it is spent")
+    ap.add_argument("--n-lat", type=int, default=None, help="problems for the CPU latency rows")
     args = ap.parse_args()
 
     import jax
     import jax.numpy as jnp
     rng = np.random.default_rng(0)
     batches = [int(b) for b in args.batches.split(",")] if args.batches else ([64, 256] if args.quick else [1024, 4096, 16384])
-    n_lat = 20 if args.quick else 200
+    batches = sorted(batches)
+    n_lat = args.n_lat or (20 if args.quick else 50)
     reps = 2 if args.quick else 5
     dev = jax.devices()[0]
     info = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
                 machine=platform.machine(), processor=platform.processor(), cpus=__import__("os").cpu_count())
     rows, res = [], dict(info=info, throughput=[], latency={}, accuracy={})
 
-    # (1) batched throughput, float32 (the dtype the env runs), cold and warm
+    # (1) batched throughput, float32 (the dtype the env runs), cold and warm. Each row is
+    # printed as soon as it is measured; once the budget is spent the larger batches are skipped.
     cold_fn, warm_fn = make_solver(jax, False), make_solver(jax, True)
+    print(f"\n### HQP benchmark ({info['device']}, jax {info['jax']}, {info['cpus']} CPUs)\n", flush=True)
+    print("| batch | cold ms | warm ms | cold solves/s | warm solves/s | iters cold/warm (mean) | status ok cold/warm | first call s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     t0 = time.perf_counter()
+    last = None                                            # (batch, seconds) of the previous row
     for B in batches:
+        spent = time.perf_counter() - t0
+        predicted = 0.0 if last is None else last[1] * B / last[0]
+        if spent + predicted > args.budget:
+            print(f"| {B} | skipped: {spent:.0f} s spent + ~{predicted:.0f} s predicted > budget {args.budget:.0f} s | | | | | | |", flush=True)
+            continue
+        tb = time.perf_counter()
         prev = [follower_problem(rng) for _ in range(B)]
         nxt = [perturb(p, rng) for p in prev]
         lp = [tuple(jnp.asarray(a, jnp.float32) if a.dtype != bool else jnp.asarray(a) for a in lv) for lv in stack(prev)]
@@ -167,11 +188,15 @@ def main():
         it_c = float(np.mean(np.asarray(r_cold.iterations).sum(1) + np.asarray(r_cold.final_iterations)))
         it_w = float(np.mean(np.asarray(r_warm.iterations).sum(1) + np.asarray(r_warm.final_iterations)))
         ok_c = float(np.mean(np.asarray(r_cold.status) == 0)); ok_w = float(np.mean(np.asarray(r_warm.status) == 0))
-        entry = dict(batch=B, first_call_s=first, cold_ms=t_cold * 1e3, warm_ms=t_warm * 1e3,
-                     cold_solves_per_s=B / t_cold, warm_solves_per_s=B / t_warm,
-                     mean_iters_cold=it_c, mean_iters_warm=it_w, status_ok_cold=ok_c, status_ok_warm=ok_w,
-                     max_iters_cold=int(np.max(np.asarray(r_cold.iterations).sum(1))), max_iters_warm=int(np.max(np.asarray(r_warm.iterations).sum(1))))
-        res["throughput"].append(entry)
+        e = dict(batch=B, first_call_s=first, cold_ms=t_cold * 1e3, warm_ms=t_warm * 1e3,
+                 cold_solves_per_s=B / t_cold, warm_solves_per_s=B / t_warm,
+                 mean_iters_cold=it_c, mean_iters_warm=it_w, status_ok_cold=ok_c, status_ok_warm=ok_w,
+                 max_iters_cold=int(np.max(np.asarray(r_cold.iterations).sum(1))), max_iters_warm=int(np.max(np.asarray(r_warm.iterations).sum(1))))
+        res["throughput"].append(e)
+        last = (B, time.perf_counter() - tb)
+        print(f"| {e['batch']} | {e['cold_ms']:.1f} | {e['warm_ms']:.1f} | {e['cold_solves_per_s']:.3g} | {e['warm_solves_per_s']:.3g} | "
+              f"{e['mean_iters_cold']:.1f} / {e['mean_iters_warm']:.1f} | {e['status_ok_cold']:.3f} / {e['status_ok_warm']:.3f} | {e['first_call_s']:.1f} |",
+              flush=True)
     res["throughput_total_s"] = time.perf_counter() - t0
 
     # (2) CPU single-problem float64 latency, beside DAQP; (3) float32 vs float64 accuracy
@@ -207,12 +232,6 @@ def main():
         f32_vs_f64_x_max_rel=float(max(np.max(np.abs(a - b)) / (1 + np.max(np.abs(b))) for a, b in zip(xs32, xs64))),
         mean_level_norms_f64=n64.mean(0).tolist())
 
-    print(f"\n### HQP benchmark ({info['device']}, jax {info['jax']}, {info['cpus']} CPUs)\n")
-    print("| batch | cold ms | warm ms | cold solves/s | warm solves/s | iters cold/warm (mean) | status ok cold/warm | first call s |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
-    for e in res["throughput"]:
-        print(f"| {e['batch']} | {e['cold_ms']:.1f} | {e['warm_ms']:.1f} | {e['cold_solves_per_s']:.3g} | {e['warm_solves_per_s']:.3g} | "
-              f"{e['mean_iters_cold']:.1f} / {e['mean_iters_warm']:.1f} | {e['status_ok_cold']:.3f} / {e['status_ok_warm']:.3f} | {e['first_call_s']:.1f} |")
     L = res["latency"]; A = res["accuracy"]
     print("\n| CPU single problem (n=%d) | median us | p90 us |" % L["n"])
     print("| --- | --- | --- |")

@@ -124,15 +124,22 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         rho = (nA + nD) * xn + nb + nf
         return 0.1 * u * rho * (jnp.sqrt(2.0 * phi) + u * rho)
 
-    def newton(x, slots, soft):
+    # One stacked matrix for every product with x or p: [A; D; G]. An iteration then needs two
+    # matvecs for all residuals, and the objective at x + t p follows from them without another.
+    me, mi = A.shape[0], D.shape[0]
+    Z = jnp.concatenate([A, D, G])
+    zt = jnp.concatenate([b, f, h])
+    M = Z[: me + mi]
+    ones_e = jnp.ones(me, dtype)
+
+    def newton(x, slots, soft, zx=None):
+        zx = Z @ x - zt if zx is None else zx
         occ = (slots >= 0).astype(dtype)
         C = G[jnp.maximum(slots, 0)]
-        r = A @ x - b
-        s = D @ x - f
-        g = A.T @ r + D.T @ jnp.where(soft, s, 0.0)
-        Ds = D * soft[:, None].astype(dtype)
-        H = HA + Ds.T @ Ds + eps * eye
-        dh = h[jnp.maximum(slots, 0)] - C @ x
+        wts = jnp.concatenate([ones_e, soft.astype(dtype)])
+        g = M.T @ (zx[: me + mi] * wts)
+        H = (M * wts[:, None]).T @ M + eps * eye
+        dh = -zx[me + mi:][jnp.maximum(slots, 0)]
         return (g, H) + eqp_step(H, g, N, C, occ, dh, eps)
 
     def in_working_set(slots):
@@ -159,13 +166,15 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
 
     def body(st):
         x, slots = st.x, st.slots
-        soft = (D @ x - f) > 0
-        g, H, p, lam, _, gp = newton(x, slots, soft)
+        zx = Z @ x - zt
+        r, sx, gx = zx[:me], zx[me: me + mi], zx[me + mi:]
+        soft = sx > 0
+        g, H, p, lam, _, gp = newton(x, slots, soft, zx)
         occ = slots >= 0
         # The projected gradient, not g, against p: g's large component along the held rows would
         # otherwise swamp the directional derivative with rounding.
         dec = -(gp @ p)
-        phi = 0.5 * (jnp.sum((A @ x - b) ** 2) + jnp.sum(jnp.maximum(D @ x - f, 0.0) ** 2))
+        phi = 0.5 * (jnp.sum(r ** 2) + jnp.sum(jnp.maximum(sx, 0.0) ** 2))
         finite = jnp.all(jnp.isfinite(p)) & jnp.all(jnp.isfinite(jnp.where(occ, lam, 0.0)))
         # Stationary: the predicted decrease is below tol^2 of the objective or at the rounding
         # floor, or the last unblocked step could not decrease the objective any more.
@@ -178,20 +187,21 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
 
         # Ratio test over hard rows outside the working set.
         pn = jnp.linalg.norm(p)
-        Gp = G @ p
+        zp = Z @ p
+        Ap, Dp, Gp = zp[:me], zp[me: me + mi], zp[me + mi:]
         cand = hmask & ~in_working_set(slots) & (Gp > params.dep_tol * pn)
-        t_row = jnp.where(cand, jnp.maximum(h - G @ x, 0.0) / jnp.where(cand, Gp, 1.0), jnp.inf)
+        t_row = jnp.where(cand, jnp.maximum(-gx, 0.0) / jnp.where(cand, Gp, 1.0), jnp.inf)
         j_blk = jnp.argmin(t_row)
         t_blk = t_row[j_blk]
-        Ap = A @ p
-        t = _line_search(-dec, Ap @ Ap + eps * (p @ p), D @ x - f, D @ p, t_blk)
+        t = _line_search(-dec, Ap @ Ap + eps * (p @ p), sx, Dp, t_blk)
         blocked = jnp.isfinite(t_blk) & (t >= t_blk)
         free = slots < 0
         j_free = jnp.argmax(free)
         step = ~stationary & finite
 
         x_new = jnp.where(step, x + t * p, x)
-        phi_new = 0.5 * (jnp.sum((A @ x_new - b) ** 2) + jnp.sum(jnp.maximum(D @ x_new - f, 0.0) ** 2))
+        ts = jnp.where(step, t, 0.0)
+        phi_new = 0.5 * (jnp.sum((r + ts * Ap) ** 2) + jnp.sum(jnp.maximum(sx + ts * Dp, 0.0) ** 2))
         stall = step & ~blocked & (phi - phi_new <= floor)
         slots_add = jnp.where(blocked & free[j_free], slots.at[j_free].set(j_blk.astype(slots.dtype)), slots)
         slots_drop = slots.at[j_drop].set(-1)

@@ -1,0 +1,199 @@
+"""Sequential-op profile of one HQP solve on the follower's own problem (CPU, no GPU needed).
+
+On the GPU every batched kernel costs ~60-100 us at 4096 problems however small (FACTS.md), so
+the number of kernels one solve issues in sequence sets the floor. This script walks the jaxpr of
+one solve and counts primitives per loop body, multiplied by the loop's trip count (static for
+fori/scan; for while loops the mean iteration count measured on the same problems). "heavy"
+counts the ops XLA cannot fuse into a neighbour (dot, Cholesky, triangular solve, reductions,
+gathers/scatters, sorts, argmin/max); elementwise ops mostly fuse, so heavy is the GPU proxy.
+
+    python benchmarks/profile_hqp.py            # training stack (T1 eliminated), 36 variables
+    python benchmarks/profile_hqp.py --n 20 --json out.json
+
+Also prints the CPU float64 latency per solve, cold and warm-started from the previous step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+# One thread: the deployment loop's setting, and timings that survive a shared, loaded machine
+# (XLA's CPU thread pool turns contention into 100x latency spikes).
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+HEAVY = {
+    "dot_general", "cholesky", "triangular_solve", "reduce_sum", "reduce_max", "reduce_min",
+    "reduce_and", "reduce_or", "argmin", "argmax", "gather", "scatter", "scatter-add", "scatter_add",
+    "scatter-max", "scatter_max", "sort", "cumsum", "cumlogsumexp", "cummax", "dynamic_slice",
+    "dynamic_update_slice", "lu", "qr", "svd", "eigh", "householder_product", "reduce_precision",
+}
+
+
+def _sub_jaxprs(eqn):
+    for v in eqn.params.values():
+        if isinstance(v, jax.extend.core.ClosedJaxpr):
+            yield v.jaxpr
+        elif isinstance(v, jax.extend.core.Jaxpr):
+            yield v
+        elif isinstance(v, (tuple, list)):
+            for u in v:
+                if isinstance(u, jax.extend.core.ClosedJaxpr):
+                    yield u.jaxpr
+                elif isinstance(u, jax.extend.core.Jaxpr):
+                    yield u
+
+
+def count(jaxpr, while_trips, path="", report=None, depth=0):
+    """(total, heavy) primitive count of ``jaxpr`` with loops multiplied out. ``while_trips``:
+    a list consumed in order of appearance of while loops (their mean trip counts)."""
+    tot = heavy = 0
+    for eqn in jaxpr.eqns:
+        name = eqn.primitive.name
+        if name == "while":
+            bt, bh = count(eqn.params["body_jaxpr"].jaxpr, while_trips, path + "/while", report, depth + 1)
+            ct, ch = count(eqn.params["cond_jaxpr"].jaxpr, while_trips, path + "/while.cond", None, depth + 1)
+            n = while_trips.pop(0) if while_trips else 1.0
+            if report is not None:
+                report.append((depth, f"while (trips {n:.1f})", bt + ct, bh + ch, n))
+            tot += n * (bt + ct); heavy += n * (bh + ch)
+        elif name == "scan":
+            bt, bh = count(eqn.params["jaxpr"].jaxpr, while_trips, path + "/scan", report, depth + 1)
+            n = eqn.params["length"]
+            if report is not None:
+                report.append((depth, f"scan (length {n})", bt, bh, n))
+            tot += n * bt; heavy += n * bh
+        elif name == "cond":
+            best = (0, 0)
+            for br in eqn.params["branches"]:
+                best = max(best, count(br.jaxpr, while_trips, path + "/cond", None, depth + 1))
+            tot += best[0]; heavy += best[1]
+        else:
+            subs = list(_sub_jaxprs(eqn))
+            if subs:
+                for s in subs:
+                    t, h = count(s, while_trips, path + "/" + name, report, depth)
+                    tot += t; heavy += h
+            else:
+                tot += 1; heavy += int(name in HEAVY)
+    return tot, heavy
+
+
+# ----------------------------------------------------------------------------- the problem
+
+def follower_levels(n, seed=0, stack="training"):
+    """``n`` instances of the follower's own HQP levels (numpy float64 tuples per level), from
+    MuJoCo's C engine at randomly perturbed standing poses."""
+    import dataclasses
+    import mujoco
+    from wbcl_jax import dynamics as dyn
+    from wbcl_jax.follower.base import FollowerInput
+    from wbcl_jax.follower.config import DEPLOYMENT_CONFIG, TRAINING_CONFIG
+    from wbcl_jax.follower.wbc import WholeBodyFollower
+    from wbcl_jax.robot import load_model, robot_spec
+
+    m = load_model("flat")
+    spec = robot_spec(m)
+    base = TRAINING_CONFIG if stack == "training" else dataclasses.replace(DEPLOYMENT_CONFIG, control_dt=0.02)
+    wbc = WholeBodyFollower(spec, base)
+    rng = np.random.default_rng(seed)
+    d = mujoco.MjData(m)
+    out = []
+    build = jax.jit(lambda t, i: wbc.build_levels(t, i)[0])
+
+    def levels_at(q, qd, tgt, contact):
+        d.qpos[:] = 0
+        d.qpos[spec.qpos_adr] = q
+        d.qpos[3] = 1.0
+        mujoco.mj_kinematics(m, d)
+        d.qpos[2] -= d.site_xpos[spec.foot_site_ids][:, 2].min() - spec.foot_radius
+        d.qvel[:] = qd
+        mujoco.mj_forward(m, d)
+        terms = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), dyn.terms_mujoco(m, d, spec))
+        inp = FollowerInput(target=jnp.asarray(tgt), kp=jnp.full(18, wbc.kp), kd=jnp.full(18, wbc.kd),
+                            contact=jnp.asarray(contact), friction=jnp.asarray(0.8))
+        return [tuple(None if a is None else np.asarray(a) for a in t) for t in build(terms, inp)]
+
+    for _ in range(n):
+        q = spec.default_pose + 0.05 * rng.standard_normal(18)
+        qd = 0.1 * rng.standard_normal(m.nv)
+        tgt = spec.default_pose + 0.3 * rng.uniform(-1, 1, 18)
+        contact = (rng.random(6) < 0.7).astype(np.float64)
+        # The next control step (0.02 s later): slightly moved pose, same contacts and target.
+        dq = 0.02 * qd[6:] + 1e-3 * rng.standard_normal(18)
+        out.append((levels_at(q, qd, tgt, contact), levels_at(q + dq, qd, tgt, contact)))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=20, help="problem instances for the timing")
+    ap.add_argument("--stack", default="training", choices=["training", "deployment"])
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    jax.config.update("jax_enable_x64", True)
+    from wbcl_jax.hqp import HQPWarmStart, Task, solve
+
+    pairs = follower_levels(args.n + 1, stack=args.stack)
+    probs = [p for p, _ in pairs]
+    to_tasks = lambda lv: [Task(*[None if a is None else jnp.asarray(a) for a in t]) for t in lv]
+    shapes = [(t[0].shape, t[2].shape) for t in probs[0]]
+    cold = jax.jit(lambda lv: solve(to_tasks(lv)))
+    warm = jax.jit(lambda lv, ws: solve(to_tasks(lv), warm_start=ws))
+
+    t0 = time.perf_counter(); r = cold(probs[0]); jax.block_until_ready(r); c_cold = time.perf_counter() - t0
+    t0 = time.perf_counter(); jax.block_until_ready(warm(pairs[0][1], r.warm)); c_warm = time.perf_counter() - t0
+    tc, tw, itc, itw, stc, stw = [], [], [], [], [], []
+    def best(fn, *a):
+        ts = []
+        for _ in range(3):
+            t1 = time.perf_counter(); out = fn(*a); jax.block_until_ready(out); ts.append(time.perf_counter() - t1)
+        return min(ts), out
+
+    for lv, nxt in pairs[1:]:
+        # warm: the next control step, started from this step's solution (as the follower does)
+        rc = cold(lv)
+        t, rc2 = best(cold, nxt); tc.append(t)
+        t, rw = best(warm, nxt, rc.warm); tw.append(t)
+        rc = rc2
+        itc.append(np.append(np.asarray(rc.iterations), np.asarray(rc.final_iterations)))
+        itw.append(np.append(np.asarray(rw.iterations), np.asarray(rw.final_iterations)))
+        stc.append(int(rc.status)); stw.append(int(rw.status))
+    itc, itw = np.mean(itc, 0), np.mean(itw, 0)
+
+    res = dict(jax=jax.__version__, levels=[dict(A=list(a), D=list(d)) for a, d in shapes],
+               cold_ms=1e3 * float(np.median(tc)), warm_ms=1e3 * float(np.median(tw)),
+               compile_s=dict(cold=c_cold, warm=c_warm), iters_cold=itc.tolist(), iters_warm=itw.tolist(),
+               status_cold=stc, status_warm=stw, profile={})
+    for label, fn, args_, its in (("cold", cold, (probs[1],), itc), ("warm", warm, (pairs[0][1], r.warm), itw)):
+        jxp = jax.make_jaxpr(fn)(*args_).jaxpr
+        rep = []
+        # while loops appear once in the level scan body (one trip count for all levels: the
+        # mean over levels) and once in the minimum-norm level.
+        trips = [float(np.mean(its[:-1])), float(its[-1])]
+        tot, hv = count(jxp, trips, report=rep)
+        res["profile"][label] = dict(total=tot, heavy=hv, loops=[dict(depth=d, loop=s, body_total=t, body_heavy=h)
+                                                                 for d, s, t, h, _ in rep])
+    print(f"follower HQP ({args.stack} stack), levels (A, D) shapes: {shapes}")
+    print(f"CPU float64, jax {jax.__version__}: cold {res['cold_ms']:.2f} ms, warm {res['warm_ms']:.2f} ms "
+          f"(median over {len(tc)} problems of the best of 3); compile {c_cold:.1f} s / {c_warm:.1f} s")
+    print(f"iterations per level (+ min-norm) cold {np.round(itc, 1).tolist()}, warm {np.round(itw, 1).tolist()}")
+    print(f"status cold {np.bincount(stc, minlength=3).tolist()}, warm {np.bincount(stw, minlength=3).tolist()}")
+    for label in ("cold", "warm"):
+        p = res["profile"][label]
+        print(f"\n{label}: sequential ops per solve: {p['total']:.0f} total, {p['heavy']:.0f} heavy")
+        for l in p["loops"]:
+            print(f"  {'  ' * l['depth']}{l['loop']}: body {l['body_total']:.0f} ops ({l['body_heavy']:.0f} heavy)")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(res, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()
