@@ -144,9 +144,11 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
         hk = jnp.where(hok, hk + params.perturb * (1.0 + jnp.abs(hk)) * jitter.astype(dtype), 0.0)
         h = jax.lax.dynamic_update_slice(h, hk, (k * mi,))
         hmask = jax.lax.dynamic_update_slice(hmask, hok, (k * mi,))
+        rank_before = rank
         Q, rank, _ = append_rows(Q, rank, Ak, emk, rank_tol)
         # A working-set row may now be implied by the new equalities: drop it (it stays tight).
-        keep = _independent_slots(Q, rank, G, slots, rank_tol)
+        # Without new equality rows the slots stay independent: the check is skipped.
+        keep = _independent_slots(Q, rank, G, slots, rank_tol, rank > rank_before)
         slots = jnp.where(keep, slots, -1)
         return (x, Q, rank, h, hmask, slots), (it, st)
 
@@ -181,8 +183,10 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank)
 
 
-def _independent_slots(Q, rank, G, slots, tau):
-    from .linalg import append_rows as _ar
+def _independent_slots(Q, rank, G, slots, tau, changed):
     rows = G[jnp.maximum(slots, 0)]
-    _, _, kept = _ar(Q, rank, rows, slots >= 0, tau)
-    return kept
+    occ = slots >= 0
+    idx = jnp.arange(slots.shape[0], dtype=jnp.int32)
+    upto = jnp.where(changed, jnp.max(jnp.where(occ, idx + 1, 0), initial=0), 0)
+    _, _, kept = append_rows(Q, rank, rows, occ, tau, upto)
+    return jnp.where(changed, kept, occ)

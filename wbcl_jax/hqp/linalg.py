@@ -31,7 +31,7 @@ def _gs_step(i, carry, rows, mask, tau):
     return Q, rank + keep.astype(rank.dtype), kept.at[i].set(keep)
 
 
-def append_rows(Q, rank, rows, mask, tau):
+def append_rows(Q, rank, rows, mask, tau, upto=None):
     """Grow the orthonormal basis ``Q`` (nx, nx; columns ``>= rank`` are zero) of a row space by
     ``rows`` (m, nx) where ``mask``. Returns ``(Q, rank, kept)``.
 
@@ -42,7 +42,11 @@ def append_rows(Q, rank, rows, mask, tau):
     rows all fall out here.
     """
     init = (Q, rank, jnp.zeros(rows.shape[0], bool))
-    return jax.lax.fori_loop(0, rows.shape[0], lambda i, c: _gs_step(i, c, rows, mask, tau), init)
+    # Only up to the last row that is switched on: padded and masked rows cost nothing (on the
+    # GPU every step is ~10 sequential kernels; under vmap the batch runs to its longest member).
+    idx = jnp.arange(rows.shape[0], dtype=jnp.int32)
+    n = jnp.max(jnp.where(mask, idx + 1, 0), initial=0) if upto is None else upto
+    return jax.lax.fori_loop(0, n, lambda i, c: _gs_step(i, c, rows, mask, tau), init)
 
 
 def eqp_step(H, g, N, C, occ, dh, eps=0.0, sweeps=2):
@@ -84,7 +88,8 @@ def eqp_step(H, g, N, C, occ, dh, eps=0.0, sweeps=2):
     # Iterative refinement towards the unregularised step (H - eps I), reusing the factor: each
     # sweep shrinks the proximal bias by eps / (sigma^2 + eps) along every direction.
     def sweep(_, py):
-        res = rhs - (P @ ((H @ py) - eps * py) + py - P @ py)
+        # rhs - (P (H - eps I) py + (I - P) py), with one product by P
+        res = rhs - (P @ ((H @ py) - (eps + 1.0) * py) + py)
         return py + cho_solve(Lk, res[:, None])[:, 0]
     py = jax.lax.fori_loop(0, sweeps, sweep, py)
     py = P @ py                                  # drop rounding outside range(P)
