@@ -176,7 +176,14 @@ def main():
         rep = []
         # while loops appear once in the level scan body (one trip count for all levels: the
         # mean over levels) and once in the minimum-norm level.
-        trips = [float(np.mean(its[:-1])), float(its[-1])]
+        # In the level body: the active-set while loop, then the two Gram-Schmidt loops (rows up to
+        # the last live equality row; working-set slots, only at levels that add rank: estimated
+        # by the number of active hard rows at the end, an upper bound).
+        live = [max([i + 1 for i, on in enumerate(np.asarray(t[4]) if t[4] is not None else np.ones(t[0].shape[0], bool)) if on], default=0)
+                for t in probs[1]]
+        n_act = float(sum(np.sum(a) for a in r.active))
+        trips = [float(np.mean(its[:-1])), float(np.mean(live)),
+                 float(np.mean([n_act if l else 0.0 for l in live])), float(its[-1])]
         tot, hv = count(jxp, trips, report=rep)
         res["profile"][label] = dict(total=tot, heavy=hv, loops=[dict(depth=d, loop=s, body_total=t, body_heavy=h)
                                                                  for d, s, t, h, _ in rep])
