@@ -83,7 +83,7 @@ def save(directory, state: Any, step: int, *, meta: dict | None = None, keep: in
     """Writes ``state`` as ``directory/step_<step>`` atomically; returns its path."""
     import orbax.checkpoint as ocp
 
-    directory = pathlib.Path(directory)
+    directory = pathlib.Path(directory).resolve()  # orbax requires absolute paths
     directory.mkdir(parents=True, exist_ok=True)
     final = directory / f"step_{int(step):08d}"
     tmp = directory / f".tmp-{final.name}-{uuid.uuid4().hex[:8]}"
@@ -128,7 +128,7 @@ def _prune(directory: pathlib.Path, keep: int):
 
 
 def read_meta(path) -> dict:
-    path = pathlib.Path(path)
+    path = pathlib.Path(path).resolve()
     mfile = path / "meta.json"
     if not mfile.is_file():
         raise CheckpointError(f"{path}: not a checkpoint (no meta.json)")
@@ -144,7 +144,7 @@ def read_meta(path) -> dict:
 
 def restore_leaves(path) -> tuple[dict[str, np.ndarray], dict]:
     """All leaves of a checkpoint by path string, checksums verified; and its metadata."""
-    path = pathlib.Path(path)
+    path = pathlib.Path(path).resolve()
     meta = read_meta(path)
     try:
         raw = _checkpointer().restore(path / "state")
@@ -169,7 +169,7 @@ def restore_leaves(path) -> tuple[dict[str, np.ndarray], dict]:
 
 def restore(path, template: Any) -> tuple[Any, dict]:
     """Restores a checkpoint into the structure of ``template`` (same paths, shapes, dtypes)."""
-    path = pathlib.Path(path)
+    path = pathlib.Path(path).resolve()
     leaves, meta = restore_leaves(path)
     paths, tleaves, treedef = _paths_and_leaves(template)
     problems = []
