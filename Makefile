@@ -26,6 +26,7 @@ train: $(STAMP)
 	$(BIN)/python -m wbcl_jax.train --config $(CONFIG) --out runs/$(basename $(notdir $(CONFIG)))
 
 eval: $(STAMP)
+	@test -f wbcl_jax/eval.py || { echo "make eval: wbcl_jax.eval is not written yet (issue 6)"; exit 1; }
 	$(BIN)/python -m wbcl_jax.eval --experiment all
 
 bench: $(STAMP)
@@ -34,6 +35,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_follower.py --quick
 
 notebooks: $(STAMP)
+	@test -f tests/test_notebooks.py || { echo "make notebooks: the notebooks are not written yet (issue 7)"; exit 1; }
 	$(BIN)/python -m pytest tests/test_notebooks.py
 
 clean:
