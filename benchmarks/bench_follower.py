@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import platform
 import statistics
 import time
@@ -32,6 +31,7 @@ from wbcl_jax.follower.base import FollowerInput
 from wbcl_jax.follower.config import DEPLOYMENT_CONFIG, TRAINING_CONFIG
 from wbcl_jax.follower.wbc import WholeBodyFollower
 from wbcl_jax.robot import load_model, robot_spec
+from common import write_json  # benchmarks/ is on sys.path when a script here runs
 
 
 def timeit(fn, reps, warm=2):
@@ -191,9 +191,7 @@ def main():
         print(f"| single robot: jitted core (assembly + HQP) | {s['core_ms']:.3f} ms |")
         print(f"| single robot: deployment step (terms + core) | {s['deploy_step_ms']:.3f} ms |")
         print(f"| single robot: MJX follower call | {s['mjx_follower_ms']:.3f} ms |")
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump(res, f, indent=2)
+    write_json(a.out, res)
 
 
 if __name__ == "__main__":

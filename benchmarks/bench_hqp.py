@@ -20,11 +20,11 @@ writes the numbers. --quick: small batches and few problems (CPU smoke run).
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 
 import numpy as np
+from common import write_json  # benchmarks/ is on sys.path when a script here runs
 
 
 def follower_problem(rng, n_stance=None):
@@ -243,9 +243,7 @@ def main():
     print(f"| float64 vs DAQP cascade | {A['f64_vs_daqp_max_rel']:.2e} |")
     print(f"| float32 vs float64 | {A['f32_vs_f64_max_rel']:.2e} |")
     print(f"| float32 vs float64, x (max abs / (1+max abs)) | {A['f32_vs_f64_x_max_rel']:.2e} |")
-    if args.out:
-        with open(args.out, "w") as fh:
-            json.dump(res, fh, indent=2)
+    write_json(args.out, res)
 
 
 if __name__ == "__main__":

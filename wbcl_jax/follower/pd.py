@@ -27,8 +27,7 @@ class PDFollower:
         q = data.qpos[np.asarray(self.spec.qpos_adr)]
         qd = data.qvel[np.asarray(self.spec.dof_adr)]
         tau = inp.kp * (inp.target - q) - inp.kd * qd
-        lim = jnp.asarray(self.spec.torque_limit, dtype=tau.dtype)
-        return jnp.clip(tau, -lim, lim), state
+        return clip_torques(tau, self.spec), state
 
 
 def clip_torques(tau: jax.Array, spec: RobotSpec) -> jax.Array:
