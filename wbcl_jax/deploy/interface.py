@@ -74,12 +74,13 @@ class EpisodeLog:
 
 def run_episode(controller: Controller, scene, command: Command, duration: float, *, seed: int = 0,
                 control_dt: float = 0.002, init=None, realtime: bool = False, monitor=None,
-                progress: bool = False) -> EpisodeLog:
-    """Runs ``controller`` on the MuJoCo plant for ``duration`` s; see wbcl_jax.deploy.loop."""
+                progress: bool = False, **options) -> EpisodeLog:
+    """Runs ``controller`` on the MuJoCo plant for ``duration`` s; see :func:`wbcl_jax.deploy.loop.run_episode`
+    (``options``: ``plant`` (PlantOptions), ``noise`` (SensorNoise))."""
     from wbcl_jax.deploy import loop  # the loop imports this module
 
     return loop.run_episode(controller, scene, command, duration, seed=seed, control_dt=control_dt, init=init,
-                            realtime=realtime, monitor=monitor, progress=progress)
+                            realtime=realtime, monitor=monitor, progress=progress, **options)
 
 
 __all__ = ["Sensors", "Controller", "EpisodeLog", "run_episode", "FEET", "Command"]

@@ -1,0 +1,257 @@
+"""Deployable artefacts: the trained networks and the whole-body follower as ``jax.export`` files.
+
+``export_policy(policy, "policy.zip")`` writes the student path (student encoder sigma + body
+policy pi_b + estimator pi_e, with the observation normaliser; the parameters are constants in
+the program) as one serialised StableHLO function
+
+    (o_t (64,) float32, o_[t-k:t] (k+1, 64) float32) -> (action (18,), e_hat (10,))
+
+and a ``meta.json`` with what a controller needs around it (history length, action scale, policy
+period, default pose, method). :class:`ExportedPolicy` loads it with ``jax.export.deserialize``
+alone: no flax, no brax, no training code. Actions are the distribution's mode (deterministic).
+
+``export_follower(wbc, "follower.zip")`` does the same for ``WholeBodyFollower.solve_terms`` on
+the C engine's dynamics terms, lowered for the CPU: the configuration (stack, limits, soil,
+friction override) is frozen into the program. Its state (warm-start active sets and counters)
+travels as a flat list of arrays that the caller passes back each tick.
+
+Both files are zip archives (``meta.json`` + ``*.jaxexport``), so they can be inspected by hand.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import pathlib
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+POLICY_FORMAT = "wbcl_jax.policy_export/1"
+FOLLOWER_FORMAT = "wbcl_jax.follower_export/1"
+OBS_SIZE = 64
+EST_SIZE = 10
+TERM_FIELDS = ("M", "h", "J", "Jdqd", "foot_pos", "q", "qd", "qvel", "base_rot")
+INPUT_FIELDS = ("target", "kp", "kd", "contact", "friction")
+
+
+class ExportError(RuntimeError):
+    """An export file that cannot be used (message names the path)."""
+
+
+def _write_zip(path, meta: dict, blobs: dict[str, bytes]) -> pathlib.Path:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("meta.json", json.dumps(meta, indent=1, default=str))
+        for name, b in blobs.items():
+            z.writestr(name, bytes(b))
+    tmp.replace(path)  # a failed export leaves no half-written file under the final name
+    return path
+
+
+def _read_zip(path, fmt: str) -> tuple[dict, zipfile.ZipFile]:
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ExportError(f"{path}: no such export file")
+    try:
+        z = zipfile.ZipFile(path)
+        meta = json.loads(z.read("meta.json"))
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as e:
+        raise ExportError(f"{path}: not an export file ({e})") from e
+    if meta.get("format") != fmt:
+        raise ExportError(f"{path}: format {meta.get('format')!r}, expected {fmt!r}")
+    return meta, z
+
+
+def _deserialize(z: zipfile.ZipFile, name: str, path):
+    try:
+        return jax.export.deserialize(bytearray(z.read(name)))
+    except Exception as e:  # flatbuffer/MLIR errors have many types
+        raise ExportError(f"{path}: cannot deserialise {name} ({type(e).__name__}: {e})") from e
+
+
+# ---------------------------------------------------------------------------------- policy
+def policy_program(policy):
+    """The student path of a :class:`wbcl_jax.rl.policy.Policy` as a function of two arrays."""
+
+    def act(state, history):
+        action, aux = policy.student({"state": state, "history": history})
+        return action, aux["e_hat_vector"]
+
+    return act
+
+
+def export_policy(policy, path) -> pathlib.Path:
+    """Serialises ``policy``'s student + estimator (deterministic actions) to ``path`` (a zip)."""
+    from wbcl_jax import robot as robot_lib
+    from wbcl_jax.rl.checkpoint import git_revision
+
+    k1 = policy.history_length + 1
+    env_cfg = policy.cfg.env_config()
+    specs = (jax.ShapeDtypeStruct((OBS_SIZE,), jnp.float32), jax.ShapeDtypeStruct((k1, OBS_SIZE), jnp.float32))
+    exp = jax.export.export(jax.jit(policy_program(policy)), platforms=["cpu"])(*specs)
+    spec = robot_lib.robot_spec(robot_lib.load_model(env_cfg.scene))
+    meta = {
+        "format": POLICY_FORMAT, "history_length": policy.history_length, "obs_size": OBS_SIZE,
+        "estimate_size": EST_SIZE, "action_scale": env_cfg.action_scale, "policy_dt": env_cfg.ctrl_dt,
+        "method": policy.cfg.networks.method, "trained_follower": policy.cfg.follower,
+        "default_pose": [float(x) for x in spec.default_pose], "joint_names": list(spec.joint_names),
+        "source_step": policy.meta.get("step"), "source_git_revision": policy.meta.get("git_revision"),
+        "git_revision": git_revision(), "config": policy.cfg.to_dict(),
+    }
+    return _write_zip(path, meta, {"student.jaxexport": exp.serialize()})
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExportedPolicy:
+    """A loaded policy export: ``act(o_t, history) -> (action (18,), e_hat (10,))`` as numpy."""
+
+    path: str
+    meta: dict
+    exported: object
+
+    @classmethod
+    def load(cls, path) -> "ExportedPolicy":
+        meta, z = _read_zip(path, POLICY_FORMAT)
+        with z:
+            exp = _deserialize(z, "student.jaxexport", path)
+        return cls(str(path), meta, exp)
+
+    def __post_init__(self):
+        object.__setattr__(self, "_call", jax.jit(self.exported.call))
+
+    @property
+    def history_length(self) -> int:
+        return int(self.meta["history_length"])
+
+    @property
+    def action_scale(self) -> float:
+        return float(self.meta["action_scale"])
+
+    @property
+    def policy_dt(self) -> float:
+        return float(self.meta["policy_dt"])
+
+    @property
+    def method(self) -> str:
+        return str(self.meta["method"])
+
+    @property
+    def trained_follower(self) -> str:
+        return str(self.meta["trained_follower"])
+
+    def act(self, state, history):
+        a, e = self._call(np.asarray(state, np.float32), np.asarray(history, np.float32))
+        return np.asarray(a), np.asarray(e)
+
+
+# ---------------------------------------------------------------------------------- follower
+def follower_program(wbc):
+    """``WholeBodyFollower.solve_terms`` on flat arrays: (terms..., inputs..., *state) -> outputs."""
+    from wbcl_jax.dynamics import DynamicsTerms
+    from wbcl_jax.follower.base import FollowerInput
+
+    state0 = wbc.init_state()
+    _, treedef = jax.tree_util.tree_flatten(state0)
+    nt, ni = len(TERM_FIELDS), len(INPUT_FIELDS)
+
+    def step(*args):
+        terms = DynamicsTerms(**dict(zip(TERM_FIELDS, args[:nt])))
+        inp = FollowerInput(**dict(zip(INPUT_FIELDS, args[nt:nt + ni])))
+        st = jax.tree_util.tree_unflatten(treedef, args[nt + ni:])
+        tau, st2, sol = wbc.solve_terms(terms, inp, st)
+        i = st2.info
+        return (tau, sol.x, sol.mu, i.status, i.iterations, i.fallback) + tuple(jax.tree_util.tree_leaves(st2))
+
+    return step, state0
+
+
+def _term_specs(nv: int = 24, nf: int = 6, nj: int = 18):
+    f = jnp.float32
+    shapes = {"M": (nv, nv), "h": (nv,), "J": (3 * nf, nv), "Jdqd": (3 * nf,), "foot_pos": (nf, 3), "q": (nj,),
+              "qd": (nj,), "qvel": (nv,), "base_rot": (3, 3)}
+    ins = {"target": (nj,), "kp": (nj,), "kd": (nj,), "contact": (nf,), "friction": ()}
+    return ([jax.ShapeDtypeStruct(shapes[k], f) for k in TERM_FIELDS]
+            + [jax.ShapeDtypeStruct(ins[k], f) for k in INPUT_FIELDS])
+
+
+def export_follower(wbc, path) -> pathlib.Path:
+    """Serialises ``wbc.solve_terms`` (its config frozen in) for the CPU to ``path`` (a zip)."""
+    from wbcl_jax.rl.checkpoint import git_revision
+
+    step, state0 = follower_program(wbc)
+    leaves0 = [np.asarray(x) for x in jax.tree_util.tree_leaves(state0)]
+    specs = _term_specs() + [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves0]
+    exp = jax.export.export(jax.jit(step), platforms=["cpu"])(*specs)
+    buf = io.BytesIO()
+    np.savez(buf, *leaves0)
+    meta = {"format": FOLLOWER_FORMAT, "config": dataclasses.asdict(wbc.config), "term_fields": list(TERM_FIELDS),
+            "input_fields": list(INPUT_FIELDS), "n_state": len(leaves0), "git_revision": git_revision()}
+    return _write_zip(path, meta, {"follower.jaxexport": exp.serialize(), "state0.npz": buf.getvalue()})
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExportedFollower:
+    """A loaded follower export. ``step(terms, target, kp, kd, contact, friction, state)`` ->
+    ``(tau, info, state)``; ``terms`` has the fields of ``dynamics.DynamicsTerms`` (numpy is fine)."""
+
+    path: str
+    meta: dict
+    exported: object
+    state0: tuple
+
+    @classmethod
+    def load(cls, path) -> "ExportedFollower":
+        meta, z = _read_zip(path, FOLLOWER_FORMAT)
+        with z:
+            exp = _deserialize(z, "follower.jaxexport", path)
+            with np.load(io.BytesIO(z.read("state0.npz"))) as f:
+                state0 = tuple(f[f"arr_{i}"] for i in range(int(meta["n_state"])))
+        return cls(str(path), meta, exp, state0)
+
+    def __post_init__(self):
+        object.__setattr__(self, "_call", jax.jit(self.exported.call))
+
+    @property
+    def config(self) -> dict:
+        return self.meta["config"]
+
+    @property
+    def control_dt(self) -> float:
+        return float(self.config["control_dt"])
+
+    def init_state(self):
+        return self.state0
+
+    def step(self, terms, target, kp, kd, contact, friction, state):
+        f32 = np.float32
+        args = [np.asarray(getattr(terms, k), f32) for k in TERM_FIELDS]
+        args += [np.asarray(x, f32) for x in (target, kp, kd, contact, friction)]
+        out = self._call(*args, *state)
+        tau, x, mu, status, iters, fallback = (np.asarray(o) for o in out[:6])
+        info = {"x": x, "mu": float(mu), "status": int(status), "iterations": int(iters), "fallback": bool(fallback)}
+        return tau, info, tuple(out[6:])
+
+
+def load(path):
+    """An ExportedPolicy or ExportedFollower, by the file's format."""
+    p = pathlib.Path(path)
+    try:
+        with zipfile.ZipFile(p) as z:
+            fmt = json.loads(z.read("meta.json")).get("format")
+    except (OSError, zipfile.BadZipFile, KeyError, json.JSONDecodeError, AttributeError) as e:
+        raise ExportError(f"{p}: not an export file ({e})") from e
+    if fmt == POLICY_FORMAT:
+        return ExportedPolicy.load(p)
+    if fmt == FOLLOWER_FORMAT:
+        return ExportedFollower.load(p)
+    raise ExportError(f"{p}: unknown export format {fmt!r}")
+
+
+__all__ = ["export_policy", "export_follower", "ExportedPolicy", "ExportedFollower", "ExportError",
+           "policy_program", "follower_program", "load", "POLICY_FORMAT", "FOLLOWER_FORMAT"]
