@@ -133,6 +133,7 @@ def test_training_curves_and_timeseries_write_pngs(tmp_path):
     assert np.isnan(m["env/episode_return"][0]) and m["env/episode_return"][3] == 2.0
     fig = viz.plot_training_curves(tmp_path / "run", path=tmp_path / "curves.png")
     assert len([a for a in fig.axes if a.get_visible()]) == 4  # the default curves present
+    assert fig._repr_png_()[:8] == b"\x89PNG\r\n\x1a\n"  # shows inline in Jupyter without pyplot
     with Image.open(tmp_path / "curves.png") as im:
         assert im.size[0] > 200 and im.size[1] > 100
     with pytest.raises(KeyError, match="env/nope"):

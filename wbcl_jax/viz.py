@@ -16,7 +16,7 @@ choose another backend.
 
 Plots are ``matplotlib.figure.Figure`` objects with an Agg canvas, made without ``pyplot``: no GUI
 backend is needed, the caller's pyplot state is not touched, and in Jupyter a returned figure
-displays inline.
+displays inline as a PNG (whether or not ``%matplotlib inline`` is active).
 
 Videos: ``.mp4`` needs the ``ffmpeg`` program (through mediapy); ``.gif`` uses mediapy when ffmpeg
 is present and Pillow otherwise, so GIFs always work.
@@ -193,19 +193,18 @@ def save_video(frames, path, fps: float = 50.0) -> pathlib.Path:
 
 
 def show_video(frames, fps: float = 50.0, *, title: str | None = None):
-    """Displays frames in a notebook: mediapy's player when ffmpeg exists, else an inline GIF.
-    Returns the displayed object (None when mediapy displayed it)."""
+    """Displays frames in a notebook: mediapy's player when ffmpeg exists, else an inline GIF."""
     frames = _as_frames(frames)
     if have_ffmpeg():
         import mediapy
 
         mediapy.show_video(frames, fps=fps, title=title)
-        return None
-    from IPython.display import Image, display
+        return
+    from IPython.display import HTML, Image, display
 
-    img = Image(data=_gif_pillow(frames, fps), format="gif")
-    display(img)
-    return img
+    if title:
+        display(HTML(f"<b>{title}</b>"))
+    display(Image(data=_gif_pillow(frames, fps), format="gif"))
 
 
 # ------------------------------------------------------------------------------------------ rollouts
@@ -327,11 +326,29 @@ def episode_qpos(log, model: mujoco.MjModel, *, every: int = 1) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------ plots
 
-def _figure(nrows: int, ncols: int, panel_size=(4.0, 2.6)):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+def _figure_class():
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(panel_size[0] * ncols, panel_size[1] * nrows), layout="constrained")
+    class InlineFigure(Figure):
+        """A Figure that IPython shows as a PNG even when no pyplot backend is active."""
+
+        def _repr_png_(self):
+            buf = io.BytesIO()
+            self.savefig(buf, format="png", dpi=100)
+            return buf.getvalue()
+
+    return InlineFigure
+
+
+_FIGURE_CLASS = None
+
+
+def _figure(nrows: int, ncols: int, panel_size=(4.0, 2.6)):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    global _FIGURE_CLASS
+    _FIGURE_CLASS = _FIGURE_CLASS or _figure_class()
+    fig = _FIGURE_CLASS(figsize=(panel_size[0] * ncols, panel_size[1] * nrows), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(nrows, ncols, squeeze=False)
     return fig, axes
