@@ -36,7 +36,8 @@ from typing import Any, Mapping
 
 from wbcl_jax import robot as robot_lib
 from wbcl_jax.deploy.sensors import SensorNoise
-from wbcl_jax.follower.config import DEPLOYMENT_CONFIG, FollowerConfig, config_from_dict
+from wbcl_jax.follower.config import DEPLOYMENT_CONFIG, FollowerConfig
+from wbcl_jax.follower.config import config_from_dict as _follower_from_dict
 
 FOLLOWERS = ("wbc", "pd")
 CONTACT_SOURCES = ("estimator", "pressure", "fused")
@@ -154,7 +155,7 @@ def follower_config_from_dict(d: Mapping[str, Any], control_dt: float = 0.002, s
         d["joint_range"] = expand_joint_range(d["joint_range"])
     base = dataclasses.replace(base, control_dt=control_dt)
     try:
-        return config_from_dict(d, base, spec)
+        return _follower_from_dict(d, base, spec)
     except ValueError as e:
         raise ValueError(f"deploy config [follower_config]: {e}") from e
 

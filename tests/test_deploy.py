@@ -1,0 +1,529 @@
+"""Deployment loop (issue 7): plant, sensors, controllers, config, monitor, export, CLI.
+
+An untrained policy is used throughout: the tests check the mechanics (rates, shapes, what reaches
+a controller, hazards, torque bounds, overrides, export round trips, errors), not walking. The
+checkpoint is written once per module by ``checkpoint.save`` in the training loop's format (config
+in meta.json) from freshly initialised networks; the deployment reads only the parameters and the
+normaliser, so the batched env state of a full TrainState is left out (its MJX reset compile would
+cost ~25 s here). The whole-body follower is compiled once per config and process (controllers
+share it), and the durations are a few tens of ticks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wbcl_jax import robot as robot_lib
+from wbcl_jax.deploy import config as dcfg
+from wbcl_jax.deploy import export as dexport
+from wbcl_jax.deploy.controllers import PolicyController, StandController, fuse_contacts
+from wbcl_jax.deploy.interface import EpisodeLog, Sensors, run_episode
+from wbcl_jax.deploy.loop import Plant, PlantOptions, Truth
+from wbcl_jax.deploy.monitor import SafetyMonitor, format_report, timing_report
+from wbcl_jax.deploy.sensors import SENSOR_FIELDS, SensorNoise, read_sensors
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+CMD = np.array([0.3, 0.0, 0.1])
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return robot_lib.robot_spec(robot_lib.load_model("flat"))
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    from wbcl_jax.rl import checkpoint
+    from wbcl_jax.rl import config as config_lib
+    from wbcl_jax.rl.networks import Networks
+    from wbcl_jax.rl.train import TrainState
+
+    d = json.loads((REPO / "experiments" / "cpu_small.json").read_text())
+    cfg = config_lib.from_dict(d)
+    nets = Networks(cfg.networks)
+    k = cfg.env_config().history_length
+    params = nets.init(jax.random.PRNGKey(3), k)
+    # Larger last-layer weights than the init's, so actions and estimates vary with the input.
+    params = jax.tree_util.tree_map(lambda x: x * 3.0, params)
+    state = TrainState(params=params, opt_state={}, normalizer=nets.init_normalizer(), curriculum={},
+                       env_state=None, ep_return=jnp.zeros(1), ep_length=jnp.zeros(1),
+                       rng=jax.random.PRNGKey(0), iteration=jnp.zeros((), jnp.int32))
+    out = tmp_path_factory.mktemp("run") / "checkpoints"
+    checkpoint.save(out, jax.tree_util.tree_map(jnp.asarray, state), 0, meta={"config": cfg.to_dict()})
+    return out.parent
+
+
+@pytest.fixture(scope="module")
+def policy(ckpt):
+    from wbcl_jax.rl.policy import Policy
+
+    return Policy.from_checkpoint(ckpt)
+
+
+@pytest.fixture(scope="module")
+def wbc_log(policy):
+    ctrl = PolicyController(policy, "wbc")
+    log = run_episode(ctrl, "flat", CMD, 0.1)
+    return ctrl, log
+
+
+@pytest.fixture(scope="module")
+def exports(policy, spec, tmp_path_factory):
+    from wbcl_jax.follower import DEPLOYMENT_CONFIG, WholeBodyFollower
+
+    d = tmp_path_factory.mktemp("export")
+    p = dexport.export_policy(policy, d / "policy.zip")
+    f = dexport.export_follower(WholeBodyFollower(spec, DEPLOYMENT_CONFIG), d / "follower.zip")
+    return p, f
+
+
+# ---------------------------------------------------------------------------- interface and plant
+def test_interface_names():
+    assert SENSOR_FIELDS == ("t", "imu_quat", "imu_gyro", "imu_acc", "q", "qd", "foot_pressure")
+    s = Sensors(0.0, *(np.zeros(n) for n in (4, 3, 3, 18, 18, 6)))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.t = 1.0
+    names = {f.name for f in dataclasses.fields(EpisodeLog)}
+    assert {"t", "base_pos", "base_quat", "base_lin_vel_world", "base_lin_vel_body", "base_ang_vel_body", "q", "qd",
+            "tau", "foot_pos", "foot_contact", "foot_force", "command", "fell", "fall_time", "tick_time",
+            "info"} <= names
+
+
+@pytest.mark.parametrize("plant_dt", [0.001, 0.002])
+def test_plant_contact_is_stable(spec, plant_dt):
+    """A PD stand on the 500 Hz loop: six feet loaded with the weight, no bounce, no creep."""
+    log = run_episode(StandController(), "flat", np.zeros(3), 1.0, plant=PlantOptions(plant_dt=plant_dt))
+    assert len(log) == 500 and not log.fell
+    half = slice(250, None)
+    z = log.base_pos[half, 2]
+    assert z.std() < 1e-3 and 0.15 < z.mean() < 0.2
+    assert log.foot_contact[half].all()
+    fz = log.foot_force[half, :, 2].sum(axis=1)
+    np.testing.assert_allclose(fz, spec.total_mass * 9.81, rtol=0.03)
+    assert np.abs(log.base_lin_vel_world[half, 2]).max() < 0.01
+    creep = np.linalg.norm(log.foot_pos[-1, :, :2] - log.foot_pos[250, :, :2], axis=-1)
+    assert creep.max() < 5e-3
+
+
+def test_heightfield_scene_spawns_on_the_terrain(spec):
+    log = run_episode(StandController(), "rough", np.zeros(3), 0.3)
+    assert not log.fell
+    assert log.foot_contact[-1].sum() >= 5
+    np.testing.assert_allclose(log.foot_force[-20:, :, 2].sum(1).mean(), spec.total_mass * 9.81, rtol=0.1)
+
+
+def test_fall_is_detected_and_stops_the_episode():
+    plant = Plant("flat")
+    qpos = plant.model.qpos0.copy()
+    qpos[2] = 0.4
+    qpos[3:7] = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # rolled 90 deg: over the 60 deg limit
+    log = run_episode(StandController(), "flat", np.zeros(3), 0.5, init=qpos)
+    assert log.fell and log.fall_time == pytest.approx(0.0) and len(log) == 1
+    log = run_episode(StandController(), "flat", np.zeros(3), 0.05, init=qpos,
+                      plant=PlantOptions(stop_on_fall=False))
+    assert log.fell and len(log) == 25
+
+
+def test_run_episode_rejects_bad_input():
+    with pytest.raises(ValueError, match="command"):
+        run_episode(StandController(), "flat", np.zeros(2), 0.01)
+    with pytest.raises(ValueError, match="duration"):
+        run_episode(StandController(), "flat", np.zeros(3), -1.0)
+    with pytest.raises(ValueError, match="control_dt"):
+        run_episode(StandController(control_dt=0.004), "flat", np.zeros(3), 0.01)
+    with pytest.raises(ValueError, match="init: unknown keys"):
+        run_episode(StandController(), "flat", np.zeros(3), 0.01, init={"pos": 0})
+    with pytest.raises(ValueError, match="unknown scene"):
+        run_episode(StandController(), "moon", np.zeros(3), 0.01)
+
+    class Bad(StandController):
+        def __call__(self, s, c):
+            return np.zeros(12)
+
+    with pytest.raises(ValueError, match="shape"):
+        run_episode(Bad(), "flat", np.zeros(3), 0.01)
+
+
+# ---------------------------------------------------------------------------- sensors
+def test_sensors_are_the_truth_without_noise(spec):
+    plant = Plant("flat")
+    plant.reset({"qvel": np.linspace(-0.5, 0.5, 24)})
+    s = read_sensors(plant.model, plant.data, plant.layout)
+    d = plant.data
+    np.testing.assert_allclose(s.imu_quat, d.qpos[3:7], atol=1e-9)
+    np.testing.assert_allclose(s.imu_gyro, d.qvel[3:6], atol=1e-9)  # the env's body-frame angular velocity
+    np.testing.assert_allclose(s.q, d.qpos[spec.qpos_adr])
+    np.testing.assert_allclose(s.qd, d.qvel[spec.dof_adr])
+    for f in ("imu_quat", "imu_gyro", "imu_acc", "q", "qd", "foot_pressure"):
+        assert not getattr(s, f).flags.writeable
+    # Standing: the pressure sensors carry the weight, and equal the plant's normal forces.
+    log_s = []
+
+    class Spy(StandController):
+        def __call__(self, sensors, command):
+            log_s.append(sensors)
+            return super().__call__(sensors, command)
+
+    log = run_episode(Spy(), "flat", np.zeros(3), 0.5)
+    assert log_s[-1].foot_pressure.sum() == pytest.approx(spec.total_mass * 9.81, rel=0.03)
+    np.testing.assert_allclose(log_s[-1].foot_pressure, log.foot_force[-1, :, 2], rtol=0.05, atol=1.0)
+    np.testing.assert_allclose(log_s[-1].imu_acc, [0.0, 0.0, 9.81], atol=0.3)  # at rest: the specific force is +g
+
+
+def test_sensor_noise(spec):
+    plant = Plant("flat")
+    plant.reset()
+    noise = SensorNoise(quat=0.01, gyro=0.05, acc=0.1, q=0.01, qd=0.1, pressure=1.0)
+    rng = np.random.default_rng(0)
+    clean = read_sensors(plant.model, plant.data, plant.layout)
+    noisy = [read_sensors(plant.model, plant.data, plant.layout, noise, rng) for _ in range(300)]
+    dq = np.stack([n.q - clean.q for n in noisy])
+    assert dq.std() == pytest.approx(0.01, rel=0.1) and abs(dq.mean()) < 2e-3
+    dg = np.stack([n.imu_gyro - clean.imu_gyro for n in noisy])
+    assert dg.std() == pytest.approx(0.05, rel=0.15)
+    assert all(abs(np.linalg.norm(n.imu_quat) - 1) < 1e-9 for n in noisy)
+    assert all((n.foot_pressure >= 0).all() for n in noisy)
+    with pytest.raises(ValueError, match="'gyro'"):
+        SensorNoise(gyro=-1.0)
+
+
+def test_controller_gets_only_sensors_and_the_command(policy):
+    """Everything passed in is a Sensors or the (3,) command, and the torques are a function of
+    those alone: a second controller fed the recorded inputs offline, with no plant, reproduces them."""
+    seen = []
+
+    class Recording(PolicyController):
+        def reset(self, sensors):
+            seen.append(("reset", sensors))
+            super().reset(sensors)
+
+        def __call__(self, sensors, command, *extra, **kw):
+            assert not extra and not kw
+            seen.append(("call", sensors, np.array(command)))
+            return super().__call__(sensors, command)
+
+    ctrl = Recording(policy, "pd")
+    log = run_episode(ctrl, "flat", CMD, 0.06)
+    assert seen[0][0] == "reset" and len(seen) == 1 + len(log)
+    for item in seen:
+        s = item[1]
+        assert type(s) is Sensors
+        assert tuple(f.name for f in dataclasses.fields(s)) == SENSOR_FIELDS
+        if item[0] == "call":
+            assert item[2].shape == (3,)
+    replay = PolicyController(policy, "pd")
+    replay.reset(seen[0][1])
+    taus = np.stack([replay(s, c) for _, s, c in seen[1:]])
+    np.testing.assert_allclose(taus, log.tau, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------- policy controller
+def test_policy_rate_and_observation_match_the_env(policy, flat_env):
+    ctrl = PolicyController(policy, "pd")
+    seen = []
+
+    class Spy:
+        name = "spy"
+        control_dt = ctrl.control_dt
+
+        def reset(self, s):
+            ctrl.reset(s)
+
+        def __call__(self, s, c):
+            seen.append((s, c))
+            return ctrl(s, c)
+
+    log = run_episode(Spy(), "flat", CMD, 0.1)
+    info = log.info if log.info else ctrl.episode_info()
+    ticks = np.asarray(info["policy_tick"])
+    assert ctrl.decimation == 10 and np.nonzero(ticks)[0].tolist() == [0, 10, 20, 30, 40]
+    tgt = np.asarray(info["target"])
+    for a in range(0, 50, 10):  # targets held between policy ticks
+        np.testing.assert_array_equal(tgt[a:a + 10], np.broadcast_to(tgt[a], (10, 18)))
+    assert not np.allclose(tgt[0], tgt[10])
+    # The last observation equals HexapodEnv._obs_state on the same state, command and last action.
+    k1 = policy.history_length + 1
+    assert ctrl._history.shape == (k1, 64)
+    s, c = seen[40]
+    last_action = (tgt[30] - ctrl.q0) / ctrl.source.action_scale
+    qpos = np.concatenate([[0, 0, 0.2], s.imu_quat, s.q])
+    qvel = np.concatenate([[0, 0, 0], s.imu_gyro, s.qd])
+    ref = flat_env._obs_state(SimpleNamespace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32)),
+                              jnp.asarray(c, jnp.float32), jnp.asarray(last_action, jnp.float32))
+    np.testing.assert_allclose(ctrl._history[-1], np.asarray(ref), atol=1e-5)
+    # History: oldest first; the first observation was tiled k+1 times at the first policy tick.
+    assert np.allclose(ctrl._history[0], ctrl._history[k1 - 5]) and not np.allclose(ctrl._history[-1], ctrl._history[-2])
+
+
+def test_wbc_controller_torques_within_limits(wbc_log, spec):
+    ctrl, log = wbc_log
+    assert len(log) == 50 and log.tau.shape == (50, 18)
+    assert np.all(np.isfinite(log.tau)) and np.all(np.abs(log.tau) <= spec.torque_limit + 1e-9)
+    info = log.info
+    assert np.asarray(info["policy_tick"]).sum() == 5
+    assert info["e_hat"].shape == (50, 10) and info["contact_used"].shape == (50, 6)
+    status = np.asarray(info["follower_status"])
+    assert np.isin(status, (0, 1, 2)).all() and (status == 0).mean() > 0.5
+    assert np.all(np.asarray(info["follower_iterations"]) > 0)
+    # Friction: the estimate clipped to the configured range (no fixed friction in the default config).
+    mu = np.asarray(info["friction_used"])
+    np.testing.assert_allclose(mu, np.clip(info["e_hat"][:, 9], 0.1, 1.5), atol=1e-6)
+    # The WBC's torques are not the PD law's: it really solved the QP.
+    pd = 80 * (np.asarray(info["target"]) - log.q) - 2 * log.qd
+    assert np.abs(log.tau - np.clip(pd, -33.5, 33.5)).max() > 0.5
+
+
+def test_contact_fusion():
+    p = np.array([0.9, 0.9, 0.1, 0.1, 0.5, 0.5])
+    F = np.array([50.0, 0.0, 50.0, 0.0, 5.0, 0.0])
+    assert np.array_equal(fuse_contacts(p, F, "estimator", 5.0, 2.0), p)
+    fused = fuse_contacts(p, F, "fused", 5.0, 2.0) > 0.5
+    assert fused.tolist() == [True, False, True, False, False, False]  # a loaded foot is stance
+    assert fuse_contacts(p, F, "fused", 5.0, 2.0)[4] == pytest.approx(0.5)  # neutral pressure: the estimate
+    assert (fuse_contacts(p, F, "pressure", 5.0, 2.0) > 0.5).tolist() == [True, False, True, False, False, False]
+
+
+def test_overrides_change_the_follower_bounds(policy, spec):
+    base = PolicyController(policy, "wbc")
+    over = PolicyController(policy, "wbc", overrides={"joint_range": {"KFE": [0.3, 2.0], "RF_KFE": [0.4, 1.8]},
+                                                      "torque_cap": 20.0, "fixed_friction": 0.3, "soil": "clay",
+                                                      "stack": [["T1", "T2", "T3"], ["T4"], ["T6"], ["T5", "T7"]]})
+    kfe = [i for i, n in enumerate(spec.joint_names) if n.endswith("KFE")]
+    lb, lo = base.follower.wbc.limits, over.follower.wbc.limits
+    np.testing.assert_allclose(np.asarray(lo.q_min)[kfe], [0.4, 0.3, 0.3, 0.3, 0.3, 0.3])
+    np.testing.assert_allclose(np.asarray(lo.q_max)[kfe], [1.8, 2.0, 2.0, 2.0, 2.0, 2.0])
+    np.testing.assert_allclose(np.asarray(lb.q_min)[kfe], spec.joint_range[kfe, 0])
+    assert np.all(np.asarray(lo.tau_max) == 20.0) and np.all(np.asarray(lb.tau_max) == 33.5)
+    assert over.follower.wbc.qp_levels != base.follower.wbc.qp_levels
+    assert over.config.soil == "clay" and over.config.fixed_friction == 0.3
+    # Run it: the cap binds, and the fixed friction reaches the follower instead of the estimate.
+    log = run_episode(PolicyController(policy, "wbc", overrides={"torque_cap": 20.0, "fixed_friction": 0.3}),
+                      "flat", CMD, 0.04)
+    assert np.abs(log.tau).max() <= 20.0 + 1e-6
+    np.testing.assert_allclose(log.info["friction_used"], 0.3, atol=1e-6)
+
+
+def test_pd_follower_uses_training_gains_and_overrides(policy):
+    ctrl = PolicyController(policy, "pd", overrides={"torque_cap": 5.0, "joint_range": {"HFE": [0.7, 1.0]}})
+    assert (ctrl.pd_kp, ctrl.pd_kd) == (80.0, 2.0)  # follower/pd.py's training defaults
+    log = run_episode(ctrl, "flat", CMD, 0.04)
+    assert np.abs(log.tau).max() <= 5.0 + 1e-12
+    hfe = [i for i, n in enumerate(ctrl.spec.joint_names) if n.endswith("HFE")]
+    t = np.clip(log.info["target"], ctrl._target_lo, ctrl._target_hi)
+    assert t[:, hfe].min() >= 0.7 - 1e-12
+    np.testing.assert_allclose(log.tau, np.clip(80 * (t - log.q) - 2 * log.qd, -5, 5), atol=1e-6)
+
+
+# ---------------------------------------------------------------------------- config
+def test_example_configs_load(spec):
+    files = sorted((REPO / "experiments" / "deploy").glob("*.*"))
+    assert len(files) >= 3
+    for f in files:
+        c = dcfg.load_deploy_config(f, spec=spec)
+        assert c.follower_config.control_dt == c.control_dt
+    c = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / "sand_reduced_range.toml", spec=spec)
+    rng = dict((n, (lo, hi)) for n, lo, hi in c.follower_config.joint_range)
+    assert rng["RF_KFE"] == (0.3, 1.8) and rng["LB_KFE"] == (0.2, 2.2) and len(rng) == 6
+    assert c.follower_config.soil == "dry_sand" and c.noise.gyro == 0.01
+
+
+@pytest.mark.parametrize("d, field", [
+    ({"sceen": "flat"}, "'sceen'"),
+    ({"follower_config": {"frction": 0.3}}, "'frction'"),
+    ({"noise": {"gyroscope": 0.1}}, "'noise.gyroscope'"),
+    ({"follower_config": {"fixed_friction": -0.2}}, "'fixed_friction'"),
+    ({"follower_config": {"joint_range": {"RF_KFE": [0.0, 4.5]}}}, "'joint_range'"),
+    ({"follower_config": {"joint_range": {"HAA": [-1.0, 0.5]}}}, "outside the mechanical range"),
+    ({"follower_config": {"joint_range": {"KNEE": [0.0, 1.0]}}}, "'follower_config.joint_range'"),
+    ({"follower_config": {"stack": [["T1", "T9"]]}}, "'stack'"),
+    ({"follower_config": {"control_dt": 0.02}}, "'follower_config.control_dt'"),
+    ({"follower": "mpc"}, "'follower'"),
+    ({"command": [0.5, 0.0]}, "'command'"),
+    ({"policy_dt": 0.015}, "'policy_dt'"),
+    ({"plant_dt": 0.0015}, "'plant_dt'"),
+    ({"friction_range": [0.5, 0.1]}, "'friction_range'"),
+    ({"contact_source": "vision"}, "'contact_source'"),
+    ({"scene": "moon"}, "'scene'"),
+])
+def test_deploy_config_errors_name_the_field(d, field, spec):
+    with pytest.raises(ValueError) as e:
+        dcfg.config_from_dict(d, spec=spec)
+    assert field in str(e.value)
+
+
+def test_config_file_errors(tmp_path, spec):
+    p = tmp_path / "bad.toml"
+    p.write_text('scene = "flat"\n[follower_config]\nfixed_friction = -1.0\n')
+    with pytest.raises(ValueError, match="fixed_friction"):
+        dcfg.load_deploy_config(p, spec=spec)
+    p.write_text("scene = \n")
+    with pytest.raises(ValueError, match="cannot parse"):
+        dcfg.load_deploy_config(p, spec=spec)
+    y = tmp_path / "x.yaml"
+    y.write_text("a: 1")
+    with pytest.raises(ValueError, match="use a .toml or .json"):
+        dcfg.load_deploy_config(y, spec=spec)
+
+
+# ---------------------------------------------------------------------------- monitor
+def _truth(t, foot_xy, contact, q):
+    z3 = np.zeros(3)
+    fp = np.concatenate([foot_xy, np.zeros((6, 1))], axis=1)
+    return Truth(t, z3, np.array([1.0, 0, 0, 0]), np.eye(3), z3, z3, z3, q, np.zeros(18), fp, contact,
+                 np.zeros((6, 3)), 0.1)
+
+
+def test_monitor_counts_rising_edges_per_policy_window(spec):
+    mon = SafetyMonitor(spec)
+    xy = np.zeros((6, 2))
+    c = np.ones(6, bool)
+    q = np.asarray(spec.default_pose, float)
+    mon.reset(_truth(0.0, xy, c, q))
+    tau = np.zeros(18)
+    for i in range(10):  # window 1: a 25 N m spike on one tick of joint 0
+        mon.update(_truth(0.002 * i, xy, c, q), tau + (25.0 if i == 3 else 0.0) * np.eye(18)[0])
+    assert mon.counts["hazard_torque"] == 1 and mon.windows == 1
+    for i in range(10):  # window 2: quiet, so the torque hazard can rise again
+        mon.update(_truth(0.02 + 0.002 * i, xy, c, q), tau)
+    xy2 = xy.copy()
+    xy2[2] = (0.05, 0.0)  # foot RB slides 5 cm in stance
+    q2 = q.copy()
+    q2[4] = spec.joint_range[4, 1]  # RM_HFE at its upper limit
+    for w in range(3):  # three windows with the same state: each hazard counted once (rising edge)
+        for i in range(10):
+            mon.update(_truth(0.04 + 0.02 * w + 0.002 * i, xy2, c, q2), tau + 25.0 * np.eye(18)[0])
+    s = mon.summary()
+    assert s["hazard_slip"] == 1 and s["hazard_collision"] == 1 and s["hazard_torque"] == 2
+    assert s["max_slip"] == pytest.approx(0.05, abs=1e-6) and s["max_torque"] == pytest.approx(25.0)
+    assert s["windows"] == 5
+    # A new stance phase (lift-off, touch-down elsewhere) and another 5 cm slide count again.
+    c2 = c.copy()
+    c2[2] = False
+    for xy_, cc in ((xy2, c2), (xy2, c), (xy2 + np.array([0.05, 0.0]), c)):
+        for i in range(10):
+            mon.update(_truth(0.1, xy_, cc, q2), tau)
+    assert mon.counts["hazard_slip"] >= 2
+
+
+def test_monitor_on_the_plant(spec):
+    """A controller driving RF_HAA against its stop at full torque: one torque and one limit hazard."""
+
+    class Push(StandController):
+        def __call__(self, s, c):
+            tau = super().__call__(s, c)
+            tau[0] = 33.5
+            return tau
+
+    mon = SafetyMonitor(spec)
+    log = run_episode(Push(), "flat", np.zeros(3), 0.3, monitor=mon)
+    h = log.hazards
+    assert h["hazard_torque"] == 1 and h["hazard_collision"] >= 1 and h["windows"] == 15
+    assert log.q[-1, 0] >= spec.joint_range[0, 1] - 0.01
+    quiet = run_episode(StandController(), "flat", np.zeros(3), 0.3, monitor=SafetyMonitor(spec))
+    assert quiet.hazards["hazard_torque"] == 0 and quiet.hazards["hazard_collision"] == 0
+
+
+def test_timing_report(wbc_log):
+    _, log = wbc_log
+    rep = timing_report(log)
+    for k in ("tick", "follower", "policy"):
+        s = rep[k]
+        assert s["p50_ms"] <= s["p99_ms"] <= s["max_ms"] and s["p50_ms"] > 0
+    assert rep["policy"]["n"] == 5 and rep["tick"]["n"] == 50
+    assert rep["overrun_ticks"] == int(np.sum(log.tick_time > 0.002))
+    text = format_report(log)
+    assert "p99" in text and "policy ticks" in text
+
+
+def test_realtime_counts_overruns_and_keeps_going():
+    class Slow(StandController):
+        def __call__(self, s, c):
+            time.sleep(0.003)  # over the 2 ms budget every tick
+            return super().__call__(s, c)
+
+    log = run_episode(Slow(), "flat", np.zeros(3), 0.02, realtime=True)
+    assert len(log) == 10 and log.overruns >= 9
+    t0 = time.perf_counter()
+    log = run_episode(StandController(), "flat", np.zeros(3), 0.1, realtime=True)
+    assert len(log) == 50 and time.perf_counter() - t0 >= 0.095  # paced to wall time
+
+
+# ---------------------------------------------------------------------------- export
+def test_policy_export_round_trip(policy, exports):
+    p, _ = exports
+    e = dexport.ExportedPolicy.load(p)
+    assert e.history_length == policy.history_length and e.policy_dt == pytest.approx(0.02)
+    assert e.action_scale == pytest.approx(0.5) and e.meta["format"] == dexport.POLICY_FORMAT
+    rng = np.random.default_rng(1)
+    act = policy.student_fn()
+    for _ in range(3):
+        s = rng.normal(size=64).astype(np.float32)
+        h = rng.normal(size=(policy.history_length + 1, 64)).astype(np.float32)
+        a_ref, aux = act({"state": s, "history": h})
+        a, est = e.act(s, h)
+        np.testing.assert_allclose(a, np.asarray(a_ref), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(est, np.asarray(aux["e_hat_vector"]), rtol=1e-5, atol=1e-6)
+        assert np.abs(a).max() > 1e-3
+    # The controller runs from the file as from the checkpoint.
+    log_ck = run_episode(PolicyController(policy, "pd"), "flat", CMD, 0.04)
+    log_ex = run_episode(PolicyController(p, "pd"), "flat", CMD, 0.04)
+    np.testing.assert_allclose(log_ex.tau, log_ck.tau, atol=1e-4)
+
+
+def test_follower_export_round_trip(policy, exports, wbc_log):
+    _, f = exports
+    ef = dexport.ExportedFollower.load(f)
+    assert ef.control_dt == pytest.approx(0.002) and ef.config["stack"][2] == ["T5", "T6"]
+    ctrl = PolicyController(p := exports[0], f)
+    assert ctrl.kind == "wbc" and isinstance(ctrl.source, dexport.ExportedPolicy)
+    log = run_episode(ctrl, "flat", CMD, 0.1)
+    _, live = wbc_log
+    np.testing.assert_allclose(log.tau, live.tau, atol=1e-3)
+    np.testing.assert_array_equal(log.info["follower_status"], live.info["follower_status"])
+    with pytest.raises(ValueError, match="frozen"):
+        PolicyController(p, f, overrides={"torque_cap": 20.0})
+
+
+def test_bad_export_files(tmp_path):
+    bad = tmp_path / "x.zip"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(dexport.ExportError, match="not an export file"):
+        dexport.ExportedPolicy.load(bad)
+    with pytest.raises(dexport.ExportError, match="no such"):
+        dexport.ExportedFollower.load(tmp_path / "missing.zip")
+
+
+# ---------------------------------------------------------------------------- CLI
+def test_cli(ckpt, tmp_path, capsys):
+    from wbcl_jax.deploy.__main__ import build_parser, main
+
+    helptext = build_parser().format_help()
+    for opt in ("--scene", "--checkpoint", "--config", "--duration", "--command", "--follower", "--realtime",
+                "--export"):
+        assert opt in helptext
+    out = tmp_path / "rep.json"
+    rc = main(["--checkpoint", str(ckpt), "--duration", "0.04", "--follower", "pd", "--command", "0.2", "0", "0",
+               "--json", str(out), "--log", str(tmp_path / "log.npz")])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "hazards: slip" in text and "p99" in text
+    rep = json.loads(out.read_text())
+    assert rep["config"]["follower"] == "pd" and rep["timing"]["tick"]["n"] == 20
+    assert set(rep["hazards"]) >= {"hazard_slip", "hazard_torque", "hazard_collision"}
+    assert np.load(tmp_path / "log.npz")["tau"].shape == (20, 18)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[follower_config]\njoint_range = { RF_HFE = [-2.0, 1.0] }\n')
+    assert main(["--checkpoint", str(ckpt), "--config", str(bad)]) == 2
+    assert "joint_range" in capsys.readouterr().err
+    rc = main(["--checkpoint", str(ckpt), "--export", str(tmp_path / "exp"), "--export-only"])
+    assert rc == 0 and (tmp_path / "exp" / "policy.zip").is_file() and (tmp_path / "exp" / "follower.zip").is_file()
