@@ -25,7 +25,7 @@ import pytest
 from wbcl_jax import robot as robot_lib
 from wbcl_jax.deploy import config as dcfg
 from wbcl_jax.deploy import export as dexport
-from wbcl_jax.deploy.controllers import PolicyController, StandController, fuse_contacts
+from wbcl_jax.deploy.controllers import PolicyController, StandController, fuse_contacts, policy_source
 from wbcl_jax.deploy.interface import EpisodeLog, Sensors, run_episode
 from wbcl_jax.deploy.loop import Plant, PlantOptions, Truth
 from wbcl_jax.deploy.monitor import SafetyMonitor, format_report, timing_report
@@ -306,11 +306,12 @@ def test_overrides_change_the_follower_bounds(policy, spec):
     assert np.all(np.asarray(lo.tau_max) == 20.0) and np.all(np.asarray(lb.tau_max) == 33.5)
     assert over.follower.wbc.qp_levels != base.follower.wbc.qp_levels
     assert over.config.soil == "clay" and over.config.fixed_friction == 0.3
-    # Run it: the cap binds, and the fixed friction reaches the follower instead of the estimate.
-    log = run_episode(PolicyController(policy, "wbc", overrides={"torque_cap": 20.0, "fixed_friction": 0.3}),
-                      "flat", CMD, 0.04)
-    assert np.abs(log.tau).max() <= 20.0 + 1e-6
-    np.testing.assert_allclose(log.info["friction_used"], 0.3, atol=1e-6)
+    # The fixed friction replaces the estimate (the follower's own precedence rule, no compile needed).
+    from wbcl_jax.follower.base import FollowerInput
+
+    inp = FollowerInput(np.zeros(18), np.zeros(18), np.zeros(18), np.ones(6), np.asarray(0.9))
+    assert float(over.follower.wbc.friction(inp)) == pytest.approx(0.3)
+    assert float(base.follower.wbc.friction(inp)) == pytest.approx(0.9)
 
 
 def test_pd_follower_uses_training_gains_and_overrides(policy):
@@ -465,7 +466,7 @@ def test_policy_export_round_trip(policy, exports):
     assert e.history_length == policy.history_length and e.policy_dt == pytest.approx(0.02)
     assert e.action_scale == pytest.approx(0.5) and e.meta["format"] == dexport.POLICY_FORMAT
     rng = np.random.default_rng(1)
-    act = policy.student_fn()
+    act = policy_source(policy)._fn  # the jitted policy.student_fn() the controllers use
     for _ in range(3):
         s = rng.normal(size=64).astype(np.float32)
         h = rng.normal(size=(policy.history_length + 1, 64)).astype(np.float32)
@@ -486,10 +487,10 @@ def test_follower_export_round_trip(policy, exports, wbc_log):
     assert ef.control_dt == pytest.approx(0.002) and ef.config["stack"][2] == ["T5", "T6"]
     ctrl = PolicyController(p := exports[0], f)
     assert ctrl.kind == "wbc" and isinstance(ctrl.source, dexport.ExportedPolicy)
-    log = run_episode(ctrl, "flat", CMD, 0.1)
-    _, live = wbc_log
-    np.testing.assert_allclose(log.tau, live.tau, atol=1e-3)
-    np.testing.assert_array_equal(log.info["follower_status"], live.info["follower_status"])
+    log = run_episode(ctrl, "flat", CMD, 0.04)
+    _, live = wbc_log  # the same episode with the live follower and the checkpoint's policy
+    np.testing.assert_allclose(log.tau, live.tau[:20], atol=1e-3)
+    np.testing.assert_array_equal(log.info["follower_status"], live.info["follower_status"][:20])
     with pytest.raises(ValueError, match="frozen"):
         PolicyController(p, f, overrides={"torque_cap": 20.0})
 

@@ -235,7 +235,8 @@ class ExportedFollower:
         out = self._call(*args, *state)
         tau, x, mu, status, iters, fallback = (np.asarray(o) for o in out[:6])
         info = {"x": x, "mu": float(mu), "status": int(status), "iterations": int(iters), "fallback": bool(fallback)}
-        return tau, info, tuple(out[6:])
+        # Back to numpy: device arrays fed back in would key a second compile of the same program.
+        return tau, info, tuple(np.asarray(o) for o in out[6:])
 
 
 def load(path):

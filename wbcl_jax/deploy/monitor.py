@@ -23,6 +23,7 @@ import numpy as np
 from wbcl_jax.envs.config import SafetyConfig
 
 HAZARD_KEYS = ("hazard_slip", "hazard_torque", "hazard_collision")
+_JITTED: dict = {}
 
 
 class SafetyMonitor:
@@ -40,9 +41,11 @@ class SafetyMonitor:
             raise ValueError(f"hazard_dt {hazard_dt} must be a whole multiple of control_dt {control_dt}")
         self.window = int(round(ratio))
         self.cfg = safety
-        self._init = jax.jit(safety_lib.init_hazards)
-        self._update = jax.jit(functools.partial(safety_lib.update_hazards,
-                                                 joint_range=jnp.asarray(spec.joint_range, jnp.float32), cfg=safety))
+        key = (safety, tuple(map(tuple, np.asarray(spec.joint_range).tolist())))
+        if key not in _JITTED:  # one compile per hazard definition and robot, shared by all monitors
+            _JITTED[key] = (jax.jit(safety_lib.init_hazards), jax.jit(functools.partial(
+                safety_lib.update_hazards, joint_range=jnp.asarray(spec.joint_range, jnp.float32), cfg=safety)))
+        self._init, self._update = _JITTED[key]
         self.reset_counts()
 
     def reset_counts(self):
