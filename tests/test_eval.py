@@ -1,0 +1,209 @@
+"""``python -m wbcl_jax.eval`` end to end on the CPU (--quick, very short episodes) and the baseline registry.
+
+Test checkpoints are made without training: ``Trainer(cfg).init`` of shrunk configs (cpu_small,
+e2e, rma on flat ground), saved with the config in meta.json as train.py does. The env's reset
+is the costly compile and the three configs share their env, so the later Trainers reuse the
+first one's compiled reset. The whole evaluation runs once per module; the tests read its files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import pathlib
+
+import numpy as np
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+SHRINK = {"num_envs": 2, "unroll_length": 2, "total_steps": 4,
+          "env": {"scene": "flat", "history_length": 4, "episode_length": 10, "terrain_curriculum": False},
+          "ppo": {"num_epochs": 1, "num_minibatches": 1}}
+DURATION = "0.04"  # s per episode: 20 follower ticks, 2 policy steps
+
+
+def _config(name: str):
+    from wbcl_jax.rl import config as config_lib
+
+    d = json.loads((REPO / "experiments" / f"{name}.json").read_text())
+    d.update({k: v for k, v in SHRINK.items() if k != "env"})
+    d["env"] = dict(d.get("env", {}), **SHRINK["env"])
+    d["curriculum"] = dict(d.get("curriculum", {}), penalty_ramp_iters=2)
+    return config_lib.from_dict(d, where=name)
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    from wbcl_jax.rl import checkpoint
+    from wbcl_jax.rl.train import Trainer
+
+    root = tmp_path_factory.mktemp("ckpts")
+    out, first = {}, None
+    for method, cfg_name in (("ours", "cpu_small"), ("e2e", "e2e"), ("rma", "rma")):
+        cfg = _config(cfg_name)
+        tr = Trainer(cfg)
+        if first is not None:
+            tr._reset = first._reset  # same env config: reuse the compiled reset
+        first = first or tr
+        state = tr.init(shard=False)
+        checkpoint.save(root / method / "checkpoints", state, 0,
+                        meta={"config": cfg.to_dict(), "schedule": tr.schedule_description()})
+        out[method] = root / method
+    return out
+
+
+def _main(argv):
+    from wbcl_jax.eval.__main__ import main
+
+    so, se = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(so), contextlib.redirect_stderr(se):
+        rc = main(argv)
+    return rc, so.getvalue(), se.getvalue()
+
+
+@pytest.fixture(scope="module")
+def evaluated(ckpts, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval")
+    argv = ["--experiment", "all", "--quick", "--duration", DURATION, "--out", str(out), "--no-progress",
+            "--methods", "ours", "e2e", "rma",
+            "--checkpoint", f"ours={ckpts['ours']}", f"e2e={ckpts['e2e']}", f"rma={ckpts['rma']}"]
+    rc, stdout, stderr = _main(argv)
+    assert rc == 0, stderr[-3000:]
+    return out, stdout
+
+
+def _csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _finite(rows, keys):
+    for r in rows:
+        for k in keys:
+            v = float(r[k])
+            assert math.isfinite(v), (k, r)
+
+
+# ---------------------------------------------------------------------------- the command end to end
+def test_all_files_written(evaluated):
+    out, _ = evaluated
+    for name in ("table", "friction", "rom", "followers"):
+        for suffix in (".md", ".csv", "_episodes.csv", ".json"):
+            p = out / f"{name}{suffix}"
+            assert p.is_file() and p.stat().st_size > 0, p
+    pngs = {p.stem for p in out.glob("*.png")}
+    assert pngs == {"table_speed", "friction_rf_foot", "rom_rf_hip", "followers"}
+    for p in out.glob("*.png"):
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, p
+
+
+def test_table_rows_and_columns(evaluated, ckpts):
+    out, stdout = evaluated
+    rows = _csv(out / "table.csv")
+    assert [r["method"] for r in rows] == ["ours", "e2e", "rma"]
+    _finite(rows, ["highest_linear_mps", "highest_yaw_radps", "slope_success", "stairs_success", "hazard_slip",
+                   "hazard_collision", "hazard_torque", "hazard_slip_per_trial", "falls"])
+    for r in rows:
+        assert 0 <= float(r["slope_success"]) <= 1 and int(r["trials"]) == 1
+        assert float(r["highest_linear_mps"]) >= 0 and int(r["hazard_slip"]) >= 0
+    eps = _csv(out / "table_episodes.csv")
+    assert len(eps) == 3 * 4  # per method: two ramps, one slope and one stairs trial
+    assert {e["scenario"] for e in eps} == {"speed_linear", "speed_yaw", "slope", "stairs"}
+    for e in eps:
+        assert float(e["simulated_s"]) == pytest.approx(float(DURATION), abs=0.005)
+    md = (out / "table.md").read_text()
+    assert "| method | max linear (m/s) | max yaw (rad/s) | slopes | stairs | slippage | collision | torque |" in md
+    assert md.count("\n| ours |") == 1 and "machine:" in md and "![table_speed](table_speed.png)" in md
+    assert "| ours |" in stdout and "| rma |" in stdout  # printed at the end
+    meta = json.loads((out / "table.json").read_text())
+    assert meta["checkpoints"]["e2e"].endswith("step_00000000") and len(meta["rows"]) == 3
+
+
+def test_friction_rom_followers_rows(evaluated):
+    out, stdout = evaluated
+    fr = _csv(out / "friction.csv")
+    assert [r["variant"] for r in fr] == ["T6 off", "mu = 0.1", "mu estimated"]
+    _finite(fr, ["hazard_slip", "speed_mps", "strides"])
+    assert {"slip_mm", "step_length_m", "slip_mm_RF", "step_length_m_RF"} <= set(fr[0])
+    rom = _csv(out / "rom.csv")
+    assert [r["variant"] for r in rom] == ["ROM 15 deg", "no T2"]
+    _finite(rom, ["limit_lo_deg", "limit_hi_deg", "q_min_deg", "q_max_deg", "overrun_deg", "speed_mps",
+                  "hazard_collision"])
+    assert float(rom[0]["limit_lo_deg"]) == pytest.approx(-7.5) and float(rom[0]["limit_hi_deg"]) == pytest.approx(7.5)
+    assert float(rom[1]["limit_hi_deg"]) == pytest.approx(45.0, abs=0.1)  # mechanical range shown for 'no T2'
+    fo = _csv(out / "followers.csv")
+    assert [r["follower"] for r in fo] == ["pd", "wbc"]
+    _finite(fo, ["steady_state_error_mps", "roll_range_rad", "hazard_collision", "hazard_torque", "hazard_slip"])
+    assert {"rise_time_s", "slip_mm"} <= set(fo[0])
+    eps = _csv(out / "followers_episodes.csv")
+    assert [e["label"] for e in eps] == ["pd", "wbc"] and all(e["scene"] == "low_friction" for e in eps)
+    for title in ("Foot-terrain constraint", "Hip range of motion", "PD vs whole-body follower"):
+        assert title in stdout
+
+
+# ---------------------------------------------------------------------------- errors and registry
+def test_missing_checkpoint_of_a_named_method_is_an_error(tmp_path):
+    missing = tmp_path / "nope"
+    rc, _, err = _main(["--experiment", "table", "--quick", "--methods", "rma", "--checkpoint", f"rma={missing}",
+                        "--out", str(tmp_path / "o"), "--no-progress"])
+    assert rc == 2 and "'rma'" in err and str(missing) in err
+    assert not (tmp_path / "o" / "table.md").exists()
+    rc, _, err = _main(["--experiment", "rom", "--checkpoint", f"policy={missing}", "--out", str(tmp_path / "o")])
+    assert rc == 2 and str(missing) in err
+    rc, _, err = _main(["--experiment", "table", "--checkpoint", "bogus=x", "--out", str(tmp_path / "o")])
+    assert rc == 2 and "bogus" in err
+
+
+def test_unnamed_methods_without_checkpoints_are_skipped(ckpts, tmp_path, monkeypatch):
+    from wbcl_jax import baselines as B
+    from wbcl_jax.eval import experiments as E
+
+    monkeypatch.setattr(B, "REPO", tmp_path)  # no default checkpoints there
+    opts = E.EvalOptions(checkpoints=(("ours", str(ckpts["ours"])),))
+    run, skipped = E.resolve_methods(opts)
+    assert run[:1] == ["ours"] and "e2e" not in run and "rma" not in run
+    assert any("'e2e'" in s and str(tmp_path / "checkpoints/e2e") in s for s in skipped)
+    with pytest.raises(E.EvalError, match="'e2e'"):
+        E.resolve_methods(E.dataclasses.replace(opts, methods=("ours", "e2e")))
+
+
+def test_registry_builds_each_learned_method_and_checks_its_kind(ckpts):
+    from wbcl_jax import baselines as B
+
+    for m, follower in (("ours", "wbc"), ("e2e", "pd"), ("rma", "pd")):
+        c = B.make_controller(m, ckpts[m])
+        assert c.name == m and c.kind == follower and c.control_dt == pytest.approx(0.002)
+    assert B.make_controller("ours", ckpts["ours"], follower="pd").kind == "pd"
+    with pytest.raises(ValueError, match=r"'rma'.*'e2e'"):
+        B.load_policy(ckpts["e2e"], "rma")
+    with pytest.raises(ValueError, match="unknown method"):
+        B.make_controller("bogus")
+    assert B.needs_checkpoint("e2e") and not B.needs_checkpoint("mpc_wbc")
+
+
+def test_course_goals_from_the_terrain():
+    from wbcl_jax.eval import experiments as E
+
+    # Slope: 20 deg ramp from x = 1 m up to a 2 m plateau; stairs: 8 treads of 0.3 m from x = 1 m.
+    assert E.goal_x("slope") == pytest.approx(1 + 2 / np.tan(np.radians(20)) + E.HALF_TRUNK, abs=0.06)
+    assert E.goal_x("stairs") == pytest.approx(1 + 7 * 0.3 + E.HALF_TRUNK, abs=0.03)
+    with pytest.raises(ValueError, match="no course"):
+        E.goal_x("flat")
+
+
+def test_commands_and_trial_perturbations():
+    from wbcl_jax.eval import experiments as E
+
+    ramp = E.ramp_command((3.0, 0, 0), 0.5, 2.5)
+    assert ramp(0.2)[0] == 0 and ramp(1.5)[0] == pytest.approx(1.5) and ramp(9.0)[0] == pytest.approx(3.0)
+    step = E.step_command((1.0, 0, 0), 0.5)
+    assert step(0.49)[0] == 0 and step(0.5)[0] == 1.0
+    assert E.trial_init(0, 0) is None
+    a, b = E.trial_init(0, 1), E.trial_init(0, 2)
+    assert a != b and abs(a["xy"][1]) <= 0.3 and abs(a["yaw"]) <= 0.1 and a == E.trial_init(0, 1)
+    assert E.rom_range(40.0) == pytest.approx((-np.radians(20), np.radians(20)))

@@ -1,0 +1,99 @@
+"""``python -m wbcl_jax.eval``: the paper's evaluation in MuJoCo's C engine, follower at 500 Hz.
+
+    python -m wbcl_jax.eval --experiment table --trials 10 --out runs/eval
+    python -m wbcl_jax.eval --experiment friction --checkpoint checkpoints/flat
+    python -m wbcl_jax.eval --experiment all --checkpoint ours=runs/rough e2e=runs/e2e rma=runs/rma
+    python -m wbcl_jax.eval --experiment table --quick --methods ours e2e    # seconds-long smoke run
+
+Writes OUT/<experiment>.md, .csv, _episodes.csv, .json and PNG plots; prints each table at the end.
+Checkpoints: ``METHOD=DIR`` (ours, e2e, rma; ``policy`` for the one policy of friction / rom /
+followers), or a bare DIR for ``ours`` and ``policy``. Defaults: checkpoints/rough (ours),
+checkpoints/e2e, checkpoints/rma; the single-policy experiments use checkpoints/flat, else ours'.
+A method without a checkpoint is skipped with a warning, unless ``--methods`` names it: then it is
+an error (exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+from wbcl_jax.eval import experiments as E
+
+
+def parse_checkpoints(entries) -> tuple[tuple[str, str], ...]:
+    from wbcl_jax.baselines import METHODS, POLICY_METHOD
+
+    out = []
+    for e in entries or ():
+        key, sep, path = e.partition("=")
+        if sep and key in (*METHODS, "policy"):
+            if key not in (*POLICY_METHOD, "policy"):
+                raise E.EvalError(f"--checkpoint {e}: method {key!r} takes no checkpoint")
+            out.append((key, path))
+        elif sep and not pathlib.Path(e).exists():
+            raise E.EvalError(f"--checkpoint {e}: {key!r} is not a method; use METHOD=DIR with METHOD in "
+                              f"{(*POLICY_METHOD, 'policy')}, or a directory")
+        else:
+            out += [("ours", e), ("policy", e)]
+    return tuple(out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m wbcl_jax.eval", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p.add_argument("--experiment", choices=(*E.EXPERIMENTS, "all"), default="all")
+    p.add_argument("--checkpoint", nargs="+", metavar="[METHOD=]DIR", help="checkpoint directories (see below)")
+    p.add_argument("--methods", nargs="+", metavar="METHOD", help="table: methods to run (ours e2e rma mpc_wbc)")
+    p.add_argument("--trials", type=int, default=None, help="trials per course in the table (10; --quick: 1)")
+    p.add_argument("--duration", type=float, default=None, help="seconds per episode, every episode (overrides)")
+    p.add_argument("--out", default="runs/eval", help="output directory (default runs/eval)")
+    p.add_argument("--quick", action="store_true", help="smoke test: tiny durations, 1 trial, only mu 0.1 and ROM 15 deg; numbers mean little")
+    p.add_argument("--seed", type=int, default=0, help="trial perturbations (spawn offset and heading)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def options(args) -> E.EvalOptions:
+    trials = args.trials if args.trials is not None else (1 if args.quick else 10)
+    if trials < 1:
+        raise E.EvalError(f"--trials must be >= 1, got {trials}")
+    if args.duration is not None and not args.duration > 0:
+        raise E.EvalError(f"--duration must be positive, got {args.duration}")
+    durations = (E.QUICK if args.quick else E.FULL).with_all(args.duration)
+    if durations.settle >= min(durations.speed, durations.rom, durations.followers):
+        durations = E.dataclasses.replace(durations, settle=0.25 * args.duration)
+    # --quick keeps the extreme variants only (each follower config is one more compile).
+    quick = {"friction_mus": (0.1,), "rom_deg": (15.0,)} if args.quick else {}
+    return E.EvalOptions(checkpoints=parse_checkpoints(args.checkpoint),
+                         methods=tuple(args.methods) if args.methods else None, trials=trials, durations=durations,
+                         seed=args.seed, progress=not args.no_progress, **quick)
+
+
+def main(argv=None) -> int:
+    from wbcl_jax.baselines import MissingCheckpoint
+    from wbcl_jax.eval import report
+
+    args = build_parser().parse_args(argv)
+    try:
+        opts = options(args)
+        names = E.EXPERIMENTS if args.experiment == "all" else (args.experiment,)
+        if args.experiment not in ("table", "all") and args.methods:
+            print("note: --methods applies to the table only", file=sys.stderr)
+        written = []
+        for name in names:
+            res = E.RUNNERS[name](opts)
+            paths = report.write(res, pathlib.Path(args.out), argv=["python -m wbcl_jax.eval", *(argv or sys.argv[1:])])
+            written.append((res, paths))
+    except (E.EvalError, MissingCheckpoint) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for res, paths in written:
+        print(f"\n## {res.title}\n\n{report.markdown_table(res)}\n\n(written: {paths['md']}, {paths['csv']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
