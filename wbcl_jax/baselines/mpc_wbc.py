@@ -1,0 +1,359 @@
+"""The paper's model-based baseline "WBC": convex MPC on the centroidal model + an HQP whole-body
+controller tracking it, with a fixed tripod gait (docs/baselines.md).
+
+    ctrl = MPCWBCController()                 # implements wbcl_jax.deploy.Controller
+    ctrl.reset(sensors)
+    tau = ctrl(sensors, np.array([0.3, 0.0, 0.0]))   # every follower tick (500 Hz)
+
+Per tick: odometry from the sensors (IMU, encoders, foot pressure) onto the controller's own
+MjData; dynamics terms from it (``dynamics.terms_mujoco``: never the plant's data); every
+``mpc_every`` ticks, or when the scheduled stance set changes, one MPC solve (mpc.py); then one
+HQP solve over x = [qdd, F, tau] with the follower's task builders:
+
+    P0  T1 (eliminated in closed form), T2 kinematic limits, T3 torque limits
+    P1  T5 stance feet do not accelerate, T6 foot-force bounds with the predefined friction
+    P2  base acceleration (MPC feed-forward + PD on the reference) and swing-foot accelerations
+    P3  contact forces = the MPC's forces
+    (the solver's minimum-norm level fixes what is left)
+
+Everything on the jnp side is float64 (``jax.enable_x64`` inside each call).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from wbcl_jax import hqp
+from wbcl_jax import terramechanics as tm
+from wbcl_jax.baselines import gait as G
+from wbcl_jax.baselines import mpc as M
+from wbcl_jax.baselines import odometry as O
+from wbcl_jax.dynamics import DynamicsTerms, terms_mujoco
+from wbcl_jax.follower import tasks as T
+from wbcl_jax.follower.config import FollowerConfig, joint_limits, torque_limits, velocity_limits
+from wbcl_jax.robot import load_model, robot_spec
+
+GRAVITY = 9.81
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCWBCConfig:
+    gait: G.GaitConfig = G.GaitConfig()
+    mpc: M.MPCConfig = M.MPCConfig()
+    odometry: O.OdometryConfig = O.OdometryConfig()
+    # The follower's constraint settings (T2 horizon, torque cap, joint ranges) at 500 Hz;
+    # the friction is the predefined one below (no estimator in this baseline).
+    follower: FollowerConfig = FollowerConfig(control_dt=0.002)
+    friction: float = 0.6  # predefined mu, used by the MPC's pyramid and by T6
+    control_dt: float = 0.002  # s, the tick the deploy loop calls us at
+    mpc_every: int = 10  # ticks between MPC solves (50 Hz)
+    # ticks between whole-body solves (1: every tick, 500 Hz). In between, the last solve's
+    # torques plus joint PD (joint_kp, joint_kd) along its predicted joint trajectory.
+    wbc_every: int = 1
+    joint_kp: float = 80.0  # N m/rad (the robot's published PD gains)
+    joint_kd: float = 2.0  # N m s/rad
+    body_height: float = 0.18  # m, trunk-origin height target (default pose stands at 0.179)
+    stand_speed: float = 0.02  # |command| below this (m/s, rad/s): stand on all six feet
+    # Base PD on top of the MPC feed-forward [1/s^2, 1/s]: height, roll/pitch, velocity, yaw rate.
+    kp_height: float = 100.0
+    kd_height: float = 20.0
+    kp_tilt: float = 100.0
+    kd_tilt: float = 20.0
+    kd_vel: float = 5.0
+    kd_yaw: float = 5.0
+    kp_swing: float = 900.0  # swing-foot PD [1/s^2]
+    kd_swing: float = 60.0  # [1/s]
+    early_touchdown: float = 0.7  # a swing foot sensing contact after this swing progress stands
+    force_scale: float = 50.0  # N, the follower's scaling of F in the reduced problem
+
+    def validate(self) -> "MPCWBCConfig":
+        self.gait.validate()
+        if self.mpc.horizon * self.mpc.dt > self.gait.period + 1e-9:
+            raise ValueError("MPC horizon longer than a gait cycle: one foothold per foot would not cover it")
+        if self.mpc_every < 1 or self.wbc_every < 1:
+            raise ValueError("mpc_every and wbc_every must be >= 1")
+        if self.mpc_every % self.wbc_every:
+            raise ValueError("mpc_every must be a multiple of wbc_every (the MPC runs on WBC ticks)")
+        return self
+
+
+class Plan(NamedTuple):
+    """What one MPC solve hands to the whole-body controller until the next one."""
+
+    forces: jax.Array  # (N, 6, 3)
+    t0: jax.Array  # () gait time of the solve
+
+
+class TickOut(NamedTuple):
+    tau: jax.Array  # (18,)
+    x: jax.Array  # (60,) [qdd, F, tau]
+    stance: jax.Array  # (6,) bool, the stance the WBC used
+    f_ref: jax.Array  # (18,) the MPC forces it tracked
+    status: jax.Array  # () HQP status
+    iterations: jax.Array  # (L + 1,) active-set iterations per level and of the minimum-norm level
+    warm: hqp.HQPWarmStart
+
+
+def _x64():
+    return jax.enable_x64(True)
+
+
+def srb_params(model, spec) -> tuple[float, np.ndarray, np.ndarray]:
+    """Total mass, whole-body inertia about the CoM (trunk frame) and the CoM in the trunk frame,
+    at the default pose."""
+    d = mujoco.MjData(model)
+    d.qpos[:3] = 0.0
+    d.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+    d.qpos[spec.qpos_adr] = spec.default_pose
+    mujoco.mj_kinematics(model, d)
+    mujoco.mj_comPos(model, d)
+    com = d.subtree_com[spec.trunk_body_id].copy()
+    inertia = np.zeros((3, 3))
+    for b in range(1, model.nbody):
+        R = d.ximat[b].reshape(3, 3)
+        r = d.xipos[b] - com
+        m = model.body_mass[b]
+        inertia += R @ np.diag(model.body_inertia[b]) @ R.T + m * (r @ r * np.eye(3) - np.outer(r, r))
+    return float(model.body_mass[1:].sum()), inertia, com
+
+
+def limits_for(cfg: MPCWBCConfig, spec) -> T.Limits:
+    # the follower's period is the whole-body solve's (T2's one-period velocity bound and horizon)
+    fc = dataclasses.replace(cfg.follower, fixed_friction=cfg.friction,
+                             control_dt=cfg.control_dt * cfg.wbc_every).validate(spec)
+    rng = joint_limits(fc, spec)
+    coeffs = tm.bound_coeffs(tm.get_soil("hard"), spec.foot_radius, fc.slip_max, fz_cap=cfg.mpc.fz_max)
+    return T.Limits(q_min=rng[:, 0], q_max=rng[:, 1], qd_max=velocity_limits(fc, spec), tau_max=torque_limits(fc, spec),
+                    horizon=fc.horizon, control_dt=fc.control_dt, use_velocity_limit=fc.use_velocity_limit,
+                    force=coeffs)
+
+
+# --- pure pieces (jitted once per config) -----------------------------------------------------
+
+def footholds(cfg: MPCWBCConfig, nominal_xy, t_gait, walking, base_pos, yaw, vel, cmd):
+    t_td = G.next_touchdown(cfg.gait, t_gait)
+    fh = G.raibert_footholds(cfg.gait, base_pos[:2], yaw, vel, cmd, t_td, nominal_xy)
+    return fh
+
+
+def mpc_step(cfg: MPCWBCConfig, srb: M.SRBParams, com_offset, nominal_xy, terms: DynamicsTerms, base_pos,
+             t_gait, walking, cmd) -> M.MPCResult:
+    """One MPC solve from the estimated state (trunk origin ``base_pos``, the rest from the terms)."""
+    R = terms.base_rot
+    rpy = M.rpy_from_rot(R)
+    omega_w = R @ terms.qvel[3:6]
+    com = base_pos + R @ com_offset
+    v_com = terms.qvel[:3] + jnp.cross(omega_w, R @ com_offset)
+    x0 = jnp.concatenate([rpy, com, omega_w, v_com, jnp.array([GRAVITY], R.dtype)])
+    fh = footholds(cfg, nominal_xy, t_gait, walking, base_pos, rpy[2], terms.qvel[:3], cmd)
+    stance, feet = M.horizon_feet(cfg.gait, cfg.mpc, t_gait, walking, terms.foot_pos, fh)
+    z_des = cfg.body_height + (R @ com_offset)[2]
+    return M.solve_mpc(cfg.mpc, srb, x0, cmd, z_des, feet, stance)
+
+
+def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nominal_xy, terms: DynamicsTerms,
+               base_pos, t_gait, walking, contact, lift_pos, plan_forces, plan_t0, cmd):
+    """The HQP levels (reduced onto u = [qdd_j, F / force_scale]), the reduction, stance and MPC forces."""
+    dt = terms.M.dtype
+    gc = cfg.gait
+    sched = G.stance(gc, t_gait, walking)
+    s_sw = G.swing_progress(gc, t_gait)
+    stance = sched | (contact & (s_sw > cfg.early_touchdown))
+    R = terms.base_rot
+    rpy = M.rpy_from_rot(R)
+    omega_b = terms.qvel[3:6]
+    omega_w = R @ omega_b
+    v = terms.qvel[:3]
+    # MPC forces of the current plan step (the plan started at plan_t0 of gait time)
+    k = jnp.clip(jnp.floor((t_gait - plan_t0) / cfg.mpc.dt + 1e-9).astype(jnp.int32), 0, cfg.mpc.horizon - 1)
+    F = plan_forces[k] * stance[:, None]  # (6, 3)
+    com = base_pos + R @ com_offset
+    # feed-forward of the plan's forces through the single rigid body
+    a_ff = F.sum(0) / srb.mass - jnp.array([0.0, 0.0, GRAVITY], dt)
+    Rz = G.yaw_rot(rpy[2]).astype(dt)
+    Iw = Rz @ srb.inertia @ Rz.T
+    tq = jnp.cross(terms.foot_pos - com, F).sum(0)
+    alpha_ff = jnp.linalg.solve(Iw, tq)
+    # PD on the reference (height, roll/pitch, commanded velocity and yaw rate)
+    v_cmd = Rz[:, :2] @ cmd[:2]
+    a_lin = a_ff + jnp.array([cfg.kd_vel * (v_cmd[0] - v[0]), cfg.kd_vel * (v_cmd[1] - v[1]),
+                              cfg.kp_height * (cfg.body_height - base_pos[2]) - cfg.kd_height * v[2]], dt)
+    alpha_w = alpha_ff + jnp.array([-cfg.kp_tilt * rpy[0] - cfg.kd_tilt * omega_w[0],
+                                    -cfg.kp_tilt * rpy[1] - cfg.kd_tilt * omega_w[1],
+                                    cfg.kd_yaw * (cmd[2] - omega_w[2])], dt)
+    a_base = jnp.concatenate([a_lin, R.T @ alpha_w])
+    # swing feet: trajectory from the lift-off point to the Raibert foothold
+    fh = footholds(cfg, nominal_xy, t_gait, walking, base_pos, rpy[2], v, cmd)
+    p_ref, v_ref, a_ref = G.swing_trajectory(lift_pos, fh, s_sw, gc.swing_time, gc.step_height)
+    v_foot = (terms.J @ terms.qvel).reshape(6, 3)
+    a_sw = a_ref + cfg.kp_swing * (p_ref - terms.foot_pos) + cfg.kd_swing * (v_ref - v_foot)
+    # tasks in x = [qdd, F, tau], then reduced onto u = [qdd_j, F / force_scale]
+    t2 = T.t2_kinematic_limits(terms, lim)
+    t3 = T.t3_torque_limits(terms, lim)
+    t5 = T.t5_contact_motion(terms, stance)
+    t6 = T.t6_force_bounds(terms, lim, stance, jnp.asarray(cfg.friction, dt))
+    nx = T.NX
+    base = hqp.equality_task(jnp.zeros((6, nx), dt).at[:, :6].set(jnp.eye(6, dtype=dt)), a_base)
+    sw = hqp.equality_task(jnp.zeros((18, nx), dt).at[:, T.QDD].set(terms.J), a_sw.reshape(-1) - terms.Jdqd,
+                           jnp.repeat(~stance, 3))
+    frc = hqp.equality_task(jnp.zeros((18, nx), dt).at[:, T.FRC].set(jnp.eye(18, dtype=dt)), F.reshape(-1),
+                            jnp.repeat(stance, 3))
+    red = T.eliminate_dynamics(terms, stance, cfg.force_scale)
+    levels = [T.merge([t2, t3]), T.merge([t5, t6]), T.merge([base, sw]), frc]
+    levels = [T.reduce_task(t, red) for t in levels]
+    return levels, red, stance, F
+
+
+def wbc_tick(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nominal_xy, q_hold,
+             terms: DynamicsTerms, base_pos, t_gait, walking, contact, lift_pos, plan_forces, plan_t0, cmd,
+             warm) -> TickOut:
+    """One whole-body control step (pure): task references from the gait and the plan, HQP, torques."""
+    dt = terms.M.dtype
+    levels, red, stance, F = wbc_levels(cfg, lim, srb, com_offset, nominal_xy, terms, base_pos, t_gait, walking,
+                                        contact, lift_pos, plan_forces, plan_t0, cmd)
+    res = hqp.solve(levels, warm_start=warm)
+    x = red.x0 + red.N @ res.x
+    ok = (res.status != hqp.STATUS_NUMERICAL) & jnp.all(jnp.isfinite(x))
+    tmax = jnp.asarray(lim.tau_max, dt)
+    # numerical failure: the follower's PD fallback law towards the standing pose
+    pd = 80.0 * (q_hold - terms.q) - 2.0 * terms.qd
+    tau = jnp.clip(jnp.where(ok, jnp.nan_to_num(x[T.TAU]), pd), -tmax, tmax)
+    new_warm = jax.tree_util.tree_map(lambda a: a & ok, res.warm)
+    its = jnp.concatenate([res.iterations, res.final_iterations[None]]).astype(jnp.int32)
+    return TickOut(tau=tau, x=x, stance=stance, f_ref=F.reshape(-1), status=res.status, iterations=its, warm=new_warm)
+
+
+_CACHE: dict = {}
+
+
+def _compiled(cfg: MPCWBCConfig, lim: T.Limits, key):
+    """jit-compiled (mpc, tick) for a config; shared by controllers of the same config and model."""
+    if key not in _CACHE:
+        mpc_fn = jax.jit(functools.partial(mpc_step, cfg))
+        tick_fn = jax.jit(functools.partial(wbc_tick, cfg, lim))
+        _CACHE[key] = (mpc_fn, tick_fn)
+    return _CACHE[key]
+
+
+class MPCWBCController:
+    """The WBC baseline as a deploy ``Controller`` (wbcl_jax.deploy.interface)."""
+
+    name = "mpc_wbc"
+
+    def __init__(self, model: mujoco.MjModel | None = None, config: MPCWBCConfig = MPCWBCConfig()):
+        self.config = config.validate()
+        self.model = load_model("flat") if model is None else model
+        self.spec = robot_spec(self.model)
+        self.data = mujoco.MjData(self.model)
+        self.limits = limits_for(config, self.spec)
+        mass, inertia, com = srb_params(self.model, self.spec)
+        self.mass = mass
+        d = mujoco.MjData(self.model)
+        d.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+        d.qpos[self.spec.qpos_adr] = self.spec.default_pose
+        mujoco.mj_kinematics(self.model, d)
+        with _x64():
+            self.srb = M.SRBParams(jnp.asarray(mass, jnp.float64), jnp.asarray(inertia, jnp.float64))
+            self.com_offset = jnp.asarray(com, jnp.float64)
+            self.nominal_xy = jnp.asarray(d.site_xpos[self.spec.foot_site_ids][:, :2], jnp.float64)
+            self.q_hold = jnp.asarray(self.spec.default_pose, jnp.float64)
+        key = (config, None) if model is None else (config, id(self))
+        self._mpc, self._tick = _compiled(self.config, self.limits, key)
+        self._warm0 = None
+        self.info: dict = {}
+
+    def _tick_args(self, tj, base_pos, t_gait, contact, cmd_j, warm):
+        return (self.srb, self.com_offset, self.nominal_xy, self.q_hold, tj, base_pos, t_gait, self.walking,
+                jnp.asarray(contact), jnp.asarray(self.lift_pos), self.plan.forces, self.plan_t0, cmd_j, warm)
+
+    # -- Controller protocol ------------------------------------------------------------------
+    def reset(self, sensors) -> None:
+        c = self.config
+        self.odo = O.init(self.model, self.data, self.spec, c.odometry, sensors)
+        self.walking = False
+        self.t_start = float(sensors.t)
+        self.ticks = 0
+        self.plan = None
+        self.plan_stance = None
+        self.warm = self._warm0
+        self.prev_sched = np.ones(6, bool)
+        self.lift_pos = None
+        self.hold = None  # (tau, q, qd, qdd, t) of the last WBC solve, for the ticks in between
+        self.info = {"mpc_solves": 0, "mpc_iterations": [], "mpc_converged": [], "hqp_status": [], "hqp_iterations": [],
+                     "wbc_solves": 0}
+
+    def __call__(self, sensors, command) -> np.ndarray:
+        c = self.config
+        cmd = np.asarray(command, float).reshape(3)
+        if self.ticks > 0:
+            self.odo = O.update(self.model, self.data, self.spec, c.odometry, self.odo, sensors)
+        t = float(sensors.t)
+        solve_now = self.hold is None or self.ticks % c.wbc_every == 0
+        if not solve_now:
+            self.ticks += 1
+            return self._between(sensors, t)
+        terms = terms_mujoco(self.model, self.data, self.spec, refresh=False)
+        moving = np.abs(cmd).max() > c.stand_speed
+        if moving and not self.walking:
+            self.walking, self.t_start = True, t
+            self.prev_sched = np.ones(6, bool)
+            self.plan = None  # replan on the new schedule
+        t_gait = t - self.t_start
+        with _x64():
+            sched = np.asarray(G.stance(c.gait, t_gait, self.walking))
+            if self.walking and not moving and sched.all():
+                self.walking = False  # stop in a double-support window
+                self.plan = None
+                sched = np.ones(6, bool)
+            if self.lift_pos is None:
+                self.lift_pos = terms.foot_pos.copy()
+            lifted = self.prev_sched & ~sched
+            self.lift_pos[lifted] = terms.foot_pos[lifted]
+            self.prev_sched = sched
+            tj = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), terms)
+            base_pos = jnp.asarray(self.odo.pos, jnp.float64)
+            cmd_j = jnp.asarray(cmd if self.walking else np.zeros(3), jnp.float64)
+            replan = (self.plan is None or self.ticks % c.mpc_every == 0
+                      or not np.array_equal(sched, self.plan_stance))
+            if replan:
+                res = self._mpc(self.srb, self.com_offset, self.nominal_xy, tj, base_pos, t_gait, self.walking, cmd_j)
+                self.plan = res
+                self.plan_t0 = t_gait
+                self.plan_stance = sched
+                self.info["mpc_solves"] += 1
+                self.info["mpc_iterations"].append(int(res.qp.iterations))
+                self.info["mpc_converged"].append(bool(res.qp.converged))
+            if self.warm is None:  # an all-false warm start of the solver's own structure
+                shape = jax.eval_shape(self._tick, *self._tick_args(tj, base_pos, t_gait, self.odo.contact, cmd_j, None))
+                self._warm0 = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shape.warm)
+                self.warm = self._warm0
+            out = self._tick(*self._tick_args(tj, base_pos, t_gait, self.odo.contact, cmd_j, self.warm))
+            self.warm = out.warm
+            tau = np.asarray(out.tau)
+            qdd = np.asarray(out.x[6:T.NV])
+        self.hold = (tau, np.asarray(sensors.q, float), np.asarray(sensors.qd, float), qdd, t)
+        self.last = out
+        self.ticks += 1
+        self.info["wbc_solves"] += 1
+        self.info["hqp_status"].append(int(out.status))
+        self.info["hqp_iterations"].append(np.asarray(out.iterations))
+        return tau
+
+    def _between(self, sensors, t):
+        """Ticks between WBC solves: the solve's torques plus joint PD along its own prediction
+        (q + qd s + qdd s^2 / 2): the classical feed-forward + joint-impedance split."""
+        c = self.config
+        tau, q0, qd0, qdd, t0 = self.hold
+        s = t - t0
+        q_des = q0 + qd0 * s + 0.5 * qdd * s * s
+        qd_des = qd0 + qdd * s
+        out = tau + c.joint_kp * (q_des - np.asarray(sensors.q)) + c.joint_kd * (qd_des - np.asarray(sensors.qd))
+        lim = self.limits.tau_max
+        return np.clip(out, -lim, lim)
