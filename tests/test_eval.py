@@ -1,9 +1,9 @@
 """``python -m wbcl_jax.eval`` end to end on the CPU (--quick, very short episodes) and the baseline registry.
 
-Test checkpoints are made without training: ``Trainer(cfg).init`` of shrunk configs (cpu_small,
-e2e, rma on flat ground), saved with the config in meta.json as train.py does. The env's reset
-is the costly compile and the three configs share their env, so the later Trainers reuse the
-first one's compiled reset. The whole evaluation runs once per module; the tests read its files.
+Test checkpoints are made without training from shrunk configs (cpu_small, e2e, rma on flat
+ground), saved with the config in meta.json as train.py does. The whole evaluation runs once per
+module (``--quick``: the extreme variants only, every follower config is a compile); the tests
+read its files.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptio
 SHRINK = {"num_envs": 2, "unroll_length": 2, "total_steps": 4,
           "env": {"scene": "flat", "history_length": 4, "episode_length": 10, "terrain_curriculum": False},
           "ppo": {"num_epochs": 1, "num_minibatches": 1}}
-DURATION = "0.04"  # s per episode: 20 follower ticks, 2 policy steps
+DURATION = "0.02"  # s per episode: 10 follower ticks, 1 policy step (a WBC tick costs up to 1 s on the loaded CPU)
 
 
 def _config(name: str):
@@ -38,20 +38,30 @@ def _config(name: str):
 
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory):
+    """A step-0 checkpoint per learned method: the real networks of each (shrunk) config, untrained.
+
+    The saved TrainState holds what ``Policy.from_checkpoint`` reads (parameters, normaliser) and
+    no env state: building that needs the env's reset compiled (~30 s of this CPU, an eighth of
+    the test budget) and the evaluation never reads it.
+    """
+    import jax
+    import jax.numpy as jnp
+
     from wbcl_jax.rl import checkpoint
-    from wbcl_jax.rl.train import Trainer
+    from wbcl_jax.rl.networks import Networks
+    from wbcl_jax.rl.train import TrainState
 
     root = tmp_path_factory.mktemp("ckpts")
-    out, first = {}, None
-    for method, cfg_name in (("ours", "cpu_small"), ("e2e", "e2e"), ("rma", "rma")):
+    out = {}
+    for i, (method, cfg_name) in enumerate((("ours", "cpu_small"), ("e2e", "e2e"), ("rma", "rma"))):
         cfg = _config(cfg_name)
-        tr = Trainer(cfg)
-        if first is not None:
-            tr._reset = first._reset  # same env config: reuse the compiled reset
-        first = first or tr
-        state = tr.init(shard=False)
-        checkpoint.save(root / method / "checkpoints", state, 0,
-                        meta={"config": cfg.to_dict(), "schedule": tr.schedule_description()})
+        nets = Networks(cfg.networks)
+        params = nets.init(jax.random.PRNGKey(i), cfg.env_config().history_length)
+        state = TrainState(params=params, opt_state={}, normalizer=jax.tree_util.tree_map(jnp.asarray,
+                                                                                           nets.init_normalizer()),
+                           curriculum={}, env_state=None, ep_return=jnp.zeros(1), ep_length=jnp.zeros(1),
+                           rng=jax.random.PRNGKey(i), iteration=jnp.zeros((), jnp.int32))
+        checkpoint.save(root / method / "checkpoints", state, 0, meta={"config": cfg.to_dict()})
         out[method] = root / method
     return out
 
@@ -127,15 +137,14 @@ def test_table_rows_and_columns(evaluated, ckpts):
 def test_friction_rom_followers_rows(evaluated):
     out, stdout = evaluated
     fr = _csv(out / "friction.csv")
-    assert [r["variant"] for r in fr] == ["T6 off", "mu = 0.1", "mu estimated"]
+    assert [r["variant"] for r in fr] == ["T6 off", "mu estimated"]
     _finite(fr, ["hazard_slip", "speed_mps", "strides"])
     assert {"slip_mm", "step_length_m", "slip_mm_RF", "step_length_m_RF"} <= set(fr[0])
     rom = _csv(out / "rom.csv")
-    assert [r["variant"] for r in rom] == ["ROM 15 deg", "no T2"]
+    assert [r["variant"] for r in rom] == ["ROM 15 deg"]
     _finite(rom, ["limit_lo_deg", "limit_hi_deg", "q_min_deg", "q_max_deg", "overrun_deg", "speed_mps",
                   "hazard_collision"])
     assert float(rom[0]["limit_lo_deg"]) == pytest.approx(-7.5) and float(rom[0]["limit_hi_deg"]) == pytest.approx(7.5)
-    assert float(rom[1]["limit_hi_deg"]) == pytest.approx(45.0, abs=0.1)  # mechanical range shown for 'no T2'
     fo = _csv(out / "followers.csv")
     assert [r["follower"] for r in fo] == ["pd", "wbc"]
     _finite(fo, ["steady_state_error_mps", "roll_range_rad", "hazard_collision", "hazard_torque", "hazard_slip"])

@@ -3,7 +3,7 @@
     python -m wbcl_jax.eval --experiment table --trials 10 --out runs/eval
     python -m wbcl_jax.eval --experiment friction --checkpoint checkpoints/flat
     python -m wbcl_jax.eval --experiment all --checkpoint ours=runs/rough e2e=runs/e2e rma=runs/rma
-    python -m wbcl_jax.eval --experiment table --quick --methods ours e2e    # seconds-long smoke run
+    python -m wbcl_jax.eval --experiment table --quick --methods ours e2e    # smoke run
 
 Writes OUT/<experiment>.md, .csv, _episodes.csv, .json and PNG plots; prints each table at the end.
 Checkpoints: ``METHOD=DIR`` (ours, e2e, rma; ``policy`` for the one policy of friction / rom /
@@ -50,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trials", type=int, default=None, help="trials per course in the table (10; --quick: 1)")
     p.add_argument("--duration", type=float, default=None, help="seconds per episode, every episode (overrides)")
     p.add_argument("--out", default="runs/eval", help="output directory (default runs/eval)")
-    p.add_argument("--quick", action="store_true", help="smoke test: tiny durations, 1 trial, only mu 0.1 and ROM 15 deg; numbers mean little")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke test: tiny durations, 1 trial; friction: T6 off and the estimate; rom: 15 deg")
     p.add_argument("--seed", type=int, default=0, help="trial perturbations (spawn offset and heading)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -65,8 +66,8 @@ def options(args) -> E.EvalOptions:
     durations = (E.QUICK if args.quick else E.FULL).with_all(args.duration)
     if durations.settle >= min(durations.speed, durations.rom, durations.followers):
         durations = E.dataclasses.replace(durations, settle=0.25 * args.duration)
-    # --quick keeps the extreme variants only (each follower config is one more compile).
-    quick = {"friction_mus": (0.1,), "rom_deg": (15.0,)} if args.quick else {}
+    # --quick: one variant beside the default config each (every follower config is one more compile).
+    quick = {"friction_mus": (), "rom_deg": (15.0,), "rom_no_t2": False} if args.quick else {}
     return E.EvalOptions(checkpoints=parse_checkpoints(args.checkpoint),
                          methods=tuple(args.methods) if args.methods else None, trials=trials, durations=durations,
                          seed=args.seed, progress=not args.no_progress, **quick)

@@ -69,7 +69,9 @@ class EvalOptions:
     course_speed: float = 0.5  # m/s on the slope and the stairs (the paper's)
     walk_speed: float = 1.0  # m/s in the friction, rom and followers experiments (the paper's)
     friction_mus: tuple[float, ...] = (0.5, 0.2, 0.1)
+    friction_t6_off: bool = True  # the 'T6 off' row
     rom_deg: tuple[float, ...] = (40.0, 25.0, 15.0)
+    rom_no_t2: bool = True  # the 'no T2' row
     metric: M.MetricConfig = M.DEFAULT
 
     def checkpoint_for(self, method: str) -> str | None:
@@ -297,7 +299,7 @@ def run_table(opts: EvalOptions) -> Result:
 
 # ---------------------------------------------------------------------------- friction (F-T constraint)
 def _variants_friction(opts: EvalOptions):
-    out = [("T6 off", {"stack": T6_OFF_STACK})]
+    out = [("T6 off", {"stack": T6_OFF_STACK})] if opts.friction_t6_off else []
     out += [(f"mu = {mu:g}", {"fixed_friction": float(mu)}) for mu in opts.friction_mus]
     out.append(("mu estimated", {}))
     return out
@@ -358,7 +360,8 @@ def run_rom(opts: EvalOptions) -> Result:
     d = opts.durations
     variants = [(f"ROM {r:g} deg", {"joint_range": {"HAA": list(rom_range(r, q0))}}, rom_range(r, q0))
                 for r in opts.rom_deg]
-    variants.append(("no T2", {"stack": T2_OFF_STACK}, None))
+    if opts.rom_no_t2:
+        variants.append(("no T2", {"stack": T2_OFF_STACK}, None))
     runner = Runner("rom", len(variants), opts.progress)
     rows, logs = [], {}
     start = 0.5 * d.rom
