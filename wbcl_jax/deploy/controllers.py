@@ -28,7 +28,6 @@ paper's follower reads the estimator alone (``"estimator"``); ``"pressure"`` use
 from __future__ import annotations
 
 import dataclasses
-import math
 import pathlib
 import time
 import weakref
@@ -65,6 +64,25 @@ class CheckpointPolicy:
         return np.asarray(action), np.asarray(aux["e_hat_vector"])
 
 
+@dataclasses.dataclass(frozen=True)
+class ConstantPolicy:
+    """No network: action 0 (the default pose) and a fixed estimate. For bring-up and benchmarks:
+    the follower stands the robot with everything else of the loop unchanged."""
+
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    contact: float = 1.0  # the estimator's contact probability for every foot
+    friction: float = 0.8
+    history_length: int = 32
+    action_scale: float = 0.5
+    policy_dt: float = 0.02
+    method: str = "none"
+    trained_follower: str = "none"
+
+    def act(self, state, history):
+        e = np.concatenate([self.velocity, np.full(6, self.contact), [self.friction]])
+        return np.zeros(18), e
+
+
 _RUNNERS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
@@ -73,7 +91,7 @@ def policy_source(policy):
     from wbcl_jax.deploy.export import ExportedPolicy
     from wbcl_jax.rl.policy import Policy
 
-    if isinstance(policy, (ExportedPolicy, CheckpointPolicy)):
+    if isinstance(policy, (ExportedPolicy, CheckpointPolicy, ConstantPolicy)):
         return policy
     if isinstance(policy, Policy):
         if policy not in _RUNNERS:  # one jitted student per Policy object: controllers share the compile
@@ -258,8 +276,8 @@ class PolicyController:
         self._ticks = 0
         self._fstate = self.follower.init_state() if self.kind == "wbc" else None
         self._log: dict[str, list] = {k: [] for k in (
-            "policy_tick", "policy_time", "follower_time", "target", "e_hat", "contact_used", "friction_used",
-            "follower_status", "follower_iterations", "follower_fallback")}
+            "policy_tick", "policy_time", "follower_time", "tick_cpu_time", "target", "e_hat", "contact_used",
+            "friction_used", "follower_status", "follower_iterations", "follower_fallback")}
 
     def reset(self, sensors: Sensors) -> None:
         if not self._warm:  # compile now, not inside the first timed tick
@@ -311,6 +329,7 @@ class PolicyController:
 
     def __call__(self, sensors: Sensors, command) -> np.ndarray:
         t0 = time.perf_counter()
+        c0 = time.process_time()  # CPU time too: on a shared machine wall time mostly measures the others
         policy_tick = self._ticks % self.decimation == 0
         if policy_tick:
             self._policy_tick(sensors, command)
@@ -325,11 +344,13 @@ class PolicyController:
             tau = np.clip(self.pd_kp * (target - sensors.q) - self.pd_kd * sensors.qd, -self._tau_max, self._tau_max)
             info = {"mu": friction, "status": 0, "iterations": 0, "fallback": False}
         t2 = time.perf_counter()
+        c2 = time.process_time()
         self._ticks += 1
         L = self._log
         L["policy_tick"].append(policy_tick)
         L["policy_time"].append(t1 - t0 if policy_tick else 0.0)
         L["follower_time"].append(t2 - t1)
+        L["tick_cpu_time"].append(c2 - c0)
         L["target"].append(self._target.copy())
         L["e_hat"].append(self._e_hat.copy())
         L["contact_used"].append(contact)
@@ -367,4 +388,4 @@ class StandController:
         return np.clip(self.kp * (self.q0 - sensors.q) - self.kd * sensors.qd, -self.tau_max, self.tau_max)
 
 
-__all__ = ["PolicyController", "StandController", "CheckpointPolicy", "policy_source", "fuse_contacts"]
+__all__ = ["PolicyController", "StandController", "CheckpointPolicy", "ConstantPolicy", "policy_source", "fuse_contacts"]

@@ -100,6 +100,8 @@ def timing_report(log, control_dt: float = 0.002) -> dict:
     info = log.info or {}
     if "follower_time" in info:
         out["follower"] = _stats(info["follower_time"])
+    if "tick_cpu_time" in info:
+        out["tick_cpu"] = _stats(info["tick_cpu_time"])
     if "policy_tick" in info and "policy_time" in info:
         pt = np.asarray(info["policy_tick"], bool)
         out["policy"] = _stats(np.asarray(info["policy_time"])[pt])
@@ -122,7 +124,8 @@ def format_report(log, control_dt: float = 0.002) -> str:
                      f"max |tau| {h['max_torque']:.1f} N m, {h['windows']} windows)")
     rep = timing_report(log, control_dt)
     lines.append("wall time per tick [ms]     n      p50      p99      max")
-    for k, label in (("tick", "controller (every tick)"), ("follower", "follower part"), ("policy", "policy ticks")):
+    for k, label in (("tick", "controller (every tick)"), ("follower", "follower part"), ("policy", "policy ticks"),
+                     ("tick_cpu", "controller, CPU time")):
         if k in rep:
             s = rep[k]
             lines.append(f"  {label:24s} {s['n']:6d} {s['p50_ms']:8.3f} {s['p99_ms']:8.3f} {s['max_ms']:8.3f}")
