@@ -216,3 +216,30 @@ def test_commands_and_trial_perturbations():
     a, b = E.trial_init(0, 1), E.trial_init(0, 2)
     assert a != b and abs(a["xy"][1]) <= 0.3 and abs(a["yaw"]) <= 0.1 and a == E.trial_init(0, 1)
     assert E.rom_range(40.0) == pytest.approx((-np.radians(20), np.radians(20)))
+
+
+def test_hazards_match_the_deploy_monitor():
+    """metrics.hazard_counts on the log equals the deploy SafetyMonitor run online in the same episode."""
+    from wbcl_jax import robot as R
+    from wbcl_jax.deploy.interface import run_episode
+    from wbcl_jax.deploy.monitor import SafetyMonitor
+    from wbcl_jax.eval import metrics as M
+
+    spec = R.robot_spec(R.load_model("flat"))
+
+    class Kicker:  # PD on the default pose, the right legs' HFE kicked with 30 N m every other 40 ms
+        name, control_dt = "kicker", 0.002
+
+        def reset(self, sensors):
+            pass
+
+        def __call__(self, s, command):
+            tau = np.clip(80.0 * (spec.default_pose - s.q) - 2.0 * s.qd, -33.5, 33.5)
+            if int(s.t / 0.04) % 2:
+                tau[[1, 4, 7]] = 30.0
+            return tau
+
+    log = run_episode(Kicker(), "low_friction", np.zeros(3), 0.5, monitor=SafetyMonitor(spec))
+    mine = M.hazard_counts(log)
+    assert mine["torque"] >= 5 and mine["slip"] >= 1  # the kicks make feet slide on mu 0.1
+    assert mine == {k: int(log.hazards[f"hazard_{k}"]) for k in ("slip", "torque", "collision")}

@@ -87,8 +87,8 @@ def _hazard_scan(cfg: SafetyConfig):
 
     from wbcl_jax.envs import safety
 
-    def run(foot_xy, contact, tau_abs_max, q, joint_range):
-        h0 = safety.init_hazards(foot_xy[0], contact[0])
+    def run(xy0, contact0, foot_xy, contact, tau_abs_max, q, joint_range):
+        h0 = safety.init_hazards(xy0, contact0)
 
         def body(h, x):
             h, counts, slip = safety.update_hazards(h, foot_xy=x[0], contact=x[1], tau_abs_max=x[2], q=x[3],
@@ -103,31 +103,35 @@ def _hazard_scan(cfg: SafetyConfig):
 def hazard_events(log, joint_range: np.ndarray | None = None, cfg: MetricConfig = DEFAULT) -> dict:
     """Per policy period: times (W,) and the new hazards {slip, torque, collision} (W,) of each period.
 
-    The log is cut into periods of ``hazard_period_s``; each period is one step of the training
-    hazard counter, with the foot positions, contacts and joint angles of its last tick and the
-    per-joint maximum |tau| over its ticks. Ticks after a fall are left out.
+    The counter starts from the first tick; the log is then cut into whole periods of
+    ``hazard_period_s`` (a partial last one is dropped), each one step of the training hazard
+    counter with the foot positions, contacts and joint angles of its last tick and the per-joint
+    maximum |tau| over its ticks: what ``wbcl_jax.deploy.monitor.SafetyMonitor`` does online.
+    Ticks after a fall (later than ``fall_time``) are left out.
     """
-    alive = _alive(log)
-    T = int(alive.sum()) if not alive.all() else len(np.asarray(log.t))
+    t_all = np.asarray(log.t, float)
+    alive = t_all <= float(log.fall_time) if getattr(log, "fell", False) and log.fall_time is not None \
+        else np.ones(t_all.shape, bool)
+    T = int(np.argmin(alive)) if not alive.all() else len(t_all)
     n = max(1, int(round(cfg.hazard_period_s / control_dt(log))))
-    starts = np.arange(0, T, n)
-    if T == 0:
+    W = T // n
+    if W == 0:
         z = np.zeros(0)
         return {"t": z, "slip": z, "torque": z, "collision": z, "slip_distance": np.zeros((0, 6))}
-    last = np.minimum(starts + n - 1, T - 1)
-    tau_max = np.maximum.reduceat(np.abs(np.asarray(log.tau, float)[:T]), starts, axis=0)
-    foot_xy = np.asarray(log.foot_pos, float)[last, :, :2]
-    contact = np.asarray(log.foot_contact, bool)[last]
+    starts = np.arange(W) * n
+    last = starts + n - 1
+    tau_max = np.maximum.reduceat(np.abs(np.asarray(log.tau, float)[:W * n]), starts, axis=0)
+    pos = np.asarray(log.foot_pos, float)[:, :, :2]
+    con = np.asarray(log.foot_contact, bool)
     q = np.asarray(log.q, float)[last]
     jr = mechanical_joint_range() if joint_range is None else np.asarray(joint_range, float)
     # Pad to a power of two by repeating the last period (which adds no rising edges): few compiles.
-    W = len(starts)
     P = 1 << max(0, (W - 1).bit_length())
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], P - W, axis=0)]) if P > W else a  # noqa: E731
-    counts, slip = _hazard_scan(cfg.safety)(pad(foot_xy).astype(np.float32), pad(contact),
-                                            pad(tau_max).astype(np.float32), pad(q).astype(np.float32),
-                                            jr.astype(np.float32))
-    out = {"t": np.asarray(log.t, float)[last]}
+    f32 = np.float32
+    counts, slip = _hazard_scan(cfg.safety)(pos[0].astype(f32), con[0], pad(pos[last]).astype(f32), pad(con[last]),
+                                            pad(tau_max).astype(f32), pad(q).astype(f32), jr.astype(f32))
+    out = {"t": t_all[last]}
     for k in ("slip", "torque", "collision"):
         out[k] = np.asarray(counts[f"hazard_{k}"])[:W]
     out["slip_distance"] = np.asarray(slip)[:W]
