@@ -243,3 +243,11 @@ def test_hazards_match_the_deploy_monitor():
     mine = M.hazard_counts(log)
     assert mine["torque"] >= 5 and mine["slip"] >= 1  # the kicks make feet slide on mu 0.1
     assert mine == {k: int(log.hazards[f"hazard_{k}"]) for k in ("slip", "torque", "collision")}
+
+
+def test_all_checks_every_experiment_before_running_any(ckpts, tmp_path):
+    # The table could run (e2e given) but the single-policy experiments' policy is missing: nothing runs.
+    rc, _, err = _main(["--experiment", "all", "--methods", "e2e", "--checkpoint", f"e2e={ckpts['e2e']}",
+                        f"policy={tmp_path / 'none'}", "--out", str(tmp_path / "o"), "--no-progress"])
+    assert rc == 2 and str(tmp_path / "none") in err
+    assert not (tmp_path / "o").exists()

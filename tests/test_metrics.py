@@ -211,3 +211,12 @@ def test_summary_is_finite_for_a_gait():
     s = M.summary(gait_log())
     assert s["hazard_slip"] == 0 and s["slip_per_stride_mm"] == pytest.approx(6.0, abs=0.25)
     assert all(np.isfinite(v) for k, v in s.items() if k != "rise_time_s")
+
+
+def test_strides_end_at_a_fall():
+    log = gait_log()
+    all_ = M.strides(log, feet=[0])
+    log.fell, log.fall_time = True, 1.1  # foot 0 is in stance 1.0-1.3: that stance never ends
+    cut = M.strides(log, feet=[0])
+    # The stride 0.5 -> 1.0 s still counts (both touch-downs seen), none after it.
+    assert cut["t0"].size == np.sum(all_["t1"] <= 1.1) == 1 and cut["t1"].max() <= 1.1

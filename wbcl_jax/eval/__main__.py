@@ -83,6 +83,8 @@ def main(argv=None) -> int:
         names = E.EXPERIMENTS if args.experiment == "all" else (args.experiment,)
         if args.experiment not in ("table", "all") and args.methods:
             print("note: --methods applies to the table only", file=sys.stderr)
+        for name in names:  # every checkpoint is checked before hours of simulation start
+            E.preflight(name, opts)
         written = []
         for name in names:
             res = E.RUNNERS[name](opts)

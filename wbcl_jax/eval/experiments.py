@@ -439,6 +439,16 @@ def run_followers(opts: EvalOptions) -> Result:
 RUNNERS = {"table": run_table, "friction": run_friction, "rom": run_rom, "followers": run_followers}
 
 
+def preflight(name: str, opts: EvalOptions) -> None:
+    """Raises EvalError now, before any episode, if experiment ``name`` could not run."""
+    if name == "table":
+        methods, skipped = resolve_methods(opts)
+        if not methods:
+            raise EvalError("table: no method can run (" + "; ".join(skipped) + ")")
+    else:
+        policy_checkpoint(opts)
+
+
 # ---------------------------------------------------------------------------- small helpers
 def _mean(x) -> float:
     x = np.asarray(x, float)

@@ -145,11 +145,12 @@ def hazard_counts(log, joint_range: np.ndarray | None = None, cfg: MetricConfig 
 
 
 # ---------------------------------------------------------------------------- strides
-def stance_phases(contact: np.ndarray, dt: float, cfg: MetricConfig = DEFAULT) -> list[tuple[int, int]]:
+def stance_phases(contact: np.ndarray, dt: float, cfg: MetricConfig = DEFAULT,
+                  open_end: bool = False) -> list[tuple[int, int]]:
     """[(start, end)) tick ranges of one foot's stance phases, debounced (see MetricConfig).
 
-    A phase still open at the end of the log is dropped (its slip is not known yet); one open
-    at the start is dropped too (its touch-down was not seen).
+    A phase open at the start is dropped (its touch-down was not seen); one still open at the
+    end is dropped too (its slip is not known yet) unless ``open_end`` (its touch-down is).
     """
     c = np.asarray(contact, bool).copy()
     gap = int(round(cfg.max_gap_s / dt))
@@ -164,7 +165,8 @@ def stance_phases(contact: np.ndarray, dt: float, cfg: MetricConfig = DEFAULT) -
     ups, downs = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
     m = int(round(cfg.min_stance_s / dt))
     T = len(c)
-    return [(int(u), int(e)) for u, e in zip(ups, downs) if e - u >= max(m, 1) and u > 0 and e < T]
+    return [(int(u), int(e)) for u, e in zip(ups, downs)
+            if u > 0 and ((e < T and e - u >= max(m, 1)) or (open_end and e == T))]
 
 
 def strides(log, cfg: MetricConfig = DEFAULT, feet=None, start_s: float = 0.0) -> dict[str, np.ndarray]:
@@ -180,13 +182,15 @@ def strides(log, cfg: MetricConfig = DEFAULT, feet=None, start_s: float = 0.0) -
     dt = control_dt(log)
     t = np.asarray(log.t, float)
     alive = _alive(log)
+    n = int(np.argmin(alive)) if not alive.all() else len(t)  # a stance cut by the fall is not complete
     pos = np.asarray(log.foot_pos, float)
     yaw = euler_zyx(np.asarray(log.base_quat, float))[:, 2]
     cmd = np.asarray(log.command, float)
     feet = range(pos.shape[1]) if feet is None else feet
     rows = []
     for f in feet:
-        ph = [p for p in stance_phases(np.asarray(log.foot_contact, bool)[:, f] & alive, dt, cfg)
+        # The last phase may be open: only its touch-down is used (as the end of the stride before).
+        ph = [p for p in stance_phases(np.asarray(log.foot_contact, bool)[:n, f], dt, cfg, open_end=True)
               if t[p[0]] >= start_s]
         for (a, e), (b, _) in zip(ph[:-1], ph[1:]):
             xy = pos[a:e, f, :2]
