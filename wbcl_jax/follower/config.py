@@ -66,7 +66,16 @@ class FollowerConfig:
     contact_threshold: float = 0.5  # contact input > threshold -> stance
     eliminate_dynamics: bool = True  # substitute T1 (tau, qdd_base) in closed form: 36 variables
     force_scale: float = 50.0  # [N] F enters the reduced problem as F / force_scale (conditioning)
-    max_iter: int | None = None  # active-set iterations per level (None: the solver's default)
+    # Active-set iterations per level. Under vmap every level runs as long as its slowest env, and
+    # rollouts have a long tail (MJX env, random actions, 64 envs, uncapped: mean 14 iterations a
+    # solve over all levels, batch max 63, worst 141); a capped level returns its best feasible
+    # iterate (status 1), so hard rows still hold. None: the solver's default (3 nx + 10).
+    max_iter: int | None = 12
+    # Carry the previous solve's working sets into the next (HQP warm start). Off by default:
+    # in rollouts at 50 Hz the active set moves so much between solves that starting from the
+    # unconstrained step plus every row it violates needs fewer iterations (mean 13.7 vs 18.5,
+    # batch max 63 vs 75 in the run above).
+    warm_start: bool = False
     fallback_kp: float = 80.0  # PD torque gains used if the QP fails [N m/rad]
     fallback_kd: float = 2.0  # [N m s/rad]
 

@@ -101,9 +101,9 @@ class WholeBodyFollower:
         return self.config.kd
 
     def init_state(self) -> WBCState:
-        act = tuple(jnp.zeros(sum(_INEQ_ROWS[n] for n in lvl), bool) for lvl in self.qp_levels)
+        nin = [sum(_INEQ_ROWS[n] for n in lvl) for lvl in self.qp_levels]
         z = jnp.zeros((), jnp.int32)
-        return WBCState(hqp.HQPWarmStart(act, act),
+        return WBCState(hqp.empty_warm_start(nin),
                         WBCInfo(status=z, iterations=z, fallback=jnp.zeros((), bool), fallbacks=z, solves=z))
 
     def __call__(self, model: mjx.Model, data: mjx.Data, inp: FollowerInput, state: WBCState):
@@ -142,6 +142,10 @@ class WholeBodyFollower:
         c = self.config
         levels, red, stance, mu = self.build_levels(terms, inp)
         warm = state.warm if len(state.warm.active) == len(levels) else None
+        if warm is not None and not c.warm_start:
+            # Same pytree, all false: the solver starts each level from the unconstrained step
+            # and the rows it violates (see FollowerConfig.warm_start).
+            warm = jax.tree_util.tree_map(jnp.zeros_like, warm)
         res = hqp.solve(levels, warm_start=warm, max_iter=c.max_iter)
         x = red.x0 + red.N @ res.x if red is not None else res.x
         tau_qp = x[T.TAU]

@@ -6,10 +6,10 @@ cascade of bounded active-set QPs (see docs/hqp.md).
 """
 
 from .active_set import STATUS_MAX_ITER, STATUS_NUMERICAL, STATUS_OK
-from .cascade import HQPResult, HQPWarmStart, default_params, solve
+from .cascade import HQPResult, HQPWarmStart, default_params, empty_warm_start, solve
 from .task import Task, equality_task, inequality_task
 
 __all__ = [
-    "Task", "solve", "HQPResult", "HQPWarmStart", "default_params", "equality_task", "inequality_task",
+    "Task", "solve", "HQPResult", "HQPWarmStart", "empty_warm_start", "default_params", "equality_task", "inequality_task",
     "STATUS_OK", "STATUS_MAX_ITER", "STATUS_NUMERICAL",
 ]

@@ -19,6 +19,7 @@ with x); the minimum-norm level at the end of the cascade decides the directions
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -146,20 +147,37 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         return jnp.zeros(G.shape[0], bool).at[jnp.maximum(slots, 0)].max(slots >= 0)
 
     if warm is not None:
-        # One jump to the guessed solution; the iteration below then starts from it.
+        # Jump to the guessed solution; the iteration below then starts from it. When the jump
+        # lands outside a hard row not in the guess (the targets moved and one more row binds),
+        # the violated rows join the guess and the jump is tried once more: on the follower
+        # this turns most rejected jumps (~1 in 4) into accepted ones.
         slots0, soft0 = warm
-        _, _, p, _, piv, _ = newton(x, slots0, soft0)
-        xj = x + p
-        inW = in_working_set(slots0)
-        viol = jnp.max(jnp.where(hmask & ~inW, G @ xj - h, -jnp.inf), initial=-jnp.inf)
-        ok = (
-            jnp.all(jnp.isfinite(p))
-            & (viol <= params.dep_tol * (1.0 + jnp.linalg.norm(p)))
-            & (piv > params.dep_tol)
-            & (_objective(A, b, D, f, xj) <= phi0)
-        )
-        x = jnp.where(ok, xj, x)
-        slots = jnp.where(ok, slots0, slots)
+        slots_try = slots0
+        # The grown set is not independent by construction (duplicated rows are violated
+        # together): its Gram factor's smallest pivot must clear the floor that the factor's own
+        # regularisation puts under exactly dependent rows (sqrt(1e2 eps)) by a wide margin.
+        grow_piv = max(1e-3, 30.0 * math.sqrt(1e2 * float(jnp.finfo(dtype).eps)))
+        for attempt in range(2):
+            _, _, p, _, piv, _ = newton(x, slots_try, soft0)
+            xj = x + p
+            inW = in_working_set(slots_try)
+            gap = jnp.where(hmask & ~inW, G @ xj - h, -jnp.inf)
+            tol_v = params.dep_tol * (1.0 + jnp.linalg.norm(p))
+            ok = (
+                jnp.all(jnp.isfinite(p))
+                & (jnp.max(gap, initial=-jnp.inf) <= tol_v)
+                & (piv > (params.dep_tol if attempt == 0 else grow_piv))
+                & (_objective(A, b, D, f, xj) <= phi0)
+            )
+            x = jnp.where(ok, xj, x)
+            slots = jnp.where(ok, slots_try, slots)
+            if attempt == 0:
+                grown = jnp.nonzero(inW | (gap > tol_v), size=slots.shape[0], fill_value=-1)[0]
+                retry = ~ok & jnp.any(gap > tol_v)
+                # A second try only where the first failed; elsewhere it repeats the accepted jump
+                # from its own end point (a zero step), which changes nothing.
+                slots_try = jnp.where(retry, grown.astype(slots.dtype), slots)
+                phi0 = jnp.where(ok, _objective(A, b, D, f, x), phi0)
 
     def cond(st):
         return (~st.done) & (st.it < params.max_iter)

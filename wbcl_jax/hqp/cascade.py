@@ -16,10 +16,27 @@ from .task import Task
 
 class HQPWarmStart(NamedTuple):
     """What a previous solve learnt, per level (shapes of that level's inequality rows):
-    ``active``: rows in the final working set; ``violated``: rows with a positive slack."""
+    ``active``: rows in the final working set; ``violated``: rows with a positive slack;
+    ``working`` (optional, (L + 1, L * mi) bool, mi = the largest level's inequality count):
+    the working set of hard rows at the end of each level and of the minimum-norm level.
+
+    ``working`` is what makes a warm start pay: the final working set loses every row that a
+    lower level's equalities imply (a full-rank stack ends with none), while the per-level sets
+    are exactly what each level needs to jump to its optimum. ``empty_warm_start`` gives the
+    all-false value of the right shapes (to initialise a carry)."""
 
     active: Tuple[jnp.ndarray, ...]
     violated: Tuple[jnp.ndarray, ...]
+    working: Optional[jnp.ndarray] = None
+
+
+def empty_warm_start(nin: Sequence[int]) -> HQPWarmStart:
+    """All-false warm start for a stack whose levels have ``nin[k]`` inequality rows; same pytree
+    structure as ``HQPResult.warm``, so it can initialise an env state or a scan carry."""
+    nin = [int(n) for n in nin]
+    L, mi = len(nin), max(1, max(nin, default=0))
+    act = tuple(jnp.zeros(n, bool) for n in nin)
+    return HQPWarmStart(act, act, jnp.zeros((L + 1, L * mi), bool))
 
 
 class HQPResult(NamedTuple):
@@ -40,11 +57,12 @@ class HQPResult(NamedTuple):
     status: jnp.ndarray
     level_status: jnp.ndarray
     rank: jnp.ndarray
+    working: jnp.ndarray  # (L + 1, L * mi) bool: working set at the end of each level (see HQPWarmStart)
 
     @property
     def warm(self) -> HQPWarmStart:
         """The warm start for the next solve of a similar stack (carry it in an env state)."""
-        return HQPWarmStart(tuple(self.active), tuple(vk > 0 for vk in self.v))
+        return HQPWarmStart(tuple(self.active), tuple(vk > 0 for vk in self.v), self.working)
 
 
 def default_params(dtype, nx: int, max_iter=None, tol=None, reg=None, rank_tol=None):
@@ -74,13 +92,23 @@ def _warm_masks(warm_start, tasks, mi):
         return None
     if isinstance(warm_start, HQPResult):
         warm_start = warm_start.warm
+    working = None
     if isinstance(warm_start, HQPWarmStart):
-        act, vio = warm_start.active, warm_start.violated
+        act, vio, working = warm_start.active, warm_start.violated, warm_start.working
     else:
         act, vio = tuple(warm_start), tuple(jnp.zeros(t.nin, bool) for t in tasks)
+    if len(act) != len(tasks) or len(vio) != len(tasks):
+        raise ValueError(f"warm start has {len(act)} levels, the stack {len(tasks)}")
     wa = jnp.stack([_pad_rows(jnp.asarray(a, bool), mi) for a in act])
     wv = jnp.stack([_pad_rows(jnp.asarray(v, bool), mi) for v in vio])
-    return wa, wv
+    L = len(tasks)
+    if working is None:
+        # Old-style warm start: every level tries the final working set.
+        working = jnp.broadcast_to(wa.reshape(-1), (L + 1, L * mi))
+    working = jnp.asarray(working, bool)
+    if working.shape != (L + 1, L * mi):
+        raise ValueError(f"warm start 'working' has shape {working.shape}, expected {(L + 1, L * mi)}")
+    return wa, wv, working
 
 
 def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = None,
@@ -126,13 +154,14 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
 
     def level(carry, xs):
         x, Q, rank, h, hmask, slots, = carry
-        k, Ak, bk, emk, Dk, fk, imk, hok, dnk, wak, wvk = xs
+        k, Ak, bk, emk, Dk, fk, imk, hok, dnk, wrk, wvk = xs
         N = jnp.eye(nx, dtype=dtype) - Q @ Q.T
         lw = None
         if warm is not None:
-            rows = warm[0].reshape(-1) & hmask
+            rows = wrk & hmask
             lw = (jnp.nonzero(rows, size=ns, fill_value=-1)[0].astype(jnp.int32), wvk & imk)
         x, slots, it, st = solve_level(x, N, G, h, hmask, slots, Ak, bk, Dk, fk, params, lw)
+        ws = _slot_mask(slots, L * mi)
         # Freeze: this level's rows become hard, relaxed by their optimal slacks.
         vk = jnp.maximum(Dk @ x - fk, 0.0)
         hk = (fk + vk) / jnp.where(dnk > 0, dnk, 1.0)
@@ -150,14 +179,17 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
         # Without new equality rows the slots stay independent: the check is skipped.
         keep = _independent_slots(Q, rank, G, slots, rank_tol, rank > rank_before)
         slots = jnp.where(keep, slots, -1)
-        return (x, Q, rank, h, hmask, slots), (it, st)
+        return (x, Q, rank, h, hmask, slots), (it, st, ws)
 
     x0 = jnp.zeros(nx, dtype)
     carry = (x0, jnp.zeros((nx, nx), dtype), jnp.zeros((), jnp.int32), jnp.zeros(L * mi, dtype),
              jnp.zeros(L * mi, bool), jnp.full((ns,), -1, jnp.int32))
-    wa_s, wv_s = (warm if warm is not None else (jnp.zeros((L, mi), bool), jnp.zeros((L, mi), bool)))
-    xs = (jnp.arange(L, dtype=jnp.int32), A, b, em, D, f, im, hard_ok, dn, wa_s, wv_s)
-    (x, Q, rank, h, hmask, slots), (iters, lstat) = jax.lax.scan(level, carry, xs)
+    if warm is not None:
+        _, wv_s, wr_s = warm
+    else:
+        wv_s, wr_s = jnp.zeros((L, mi), bool), jnp.zeros((L + 1, L * mi), bool)
+    xs = (jnp.arange(L, dtype=jnp.int32), A, b, em, D, f, im, hard_ok, dn, wr_s[:L], wv_s)
+    (x, Q, rank, h, hmask, slots), (iters, lstat, working) = jax.lax.scan(level, carry, xs)
 
     final_it = jnp.zeros((), jnp.int32)
     final_st = jnp.zeros((), jnp.int32)
@@ -165,7 +197,7 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
         N = jnp.eye(nx, dtype=dtype) - Q @ Q.T
         lw = None
         if warm is not None:
-            lw = (jnp.nonzero(warm[0].reshape(-1) & hmask, size=ns, fill_value=-1)[0].astype(jnp.int32),
+            lw = (jnp.nonzero(wr_s[L] & hmask, size=ns, fill_value=-1)[0].astype(jnp.int32),
                   jnp.zeros(1, bool))
         I = jnp.eye(nx, dtype=dtype)
         zD = jnp.zeros((1, nx), dtype)
@@ -173,14 +205,19 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
         x, slots, final_it, final_st = solve_level(x, N, G, h, hmask, slots, I, jnp.zeros(nx, dtype),
                                                    zD, jnp.zeros(1, dtype), p_final, lw)
 
-    active_all = jnp.zeros(L * mi, bool).at[jnp.maximum(slots, 0)].max(slots >= 0).reshape(L, mi)
+    working = jnp.concatenate([working, _slot_mask(slots, L * mi)[None]])
+    active_all = _slot_mask(slots, L * mi).reshape(L, mi)
     w, v, act = [], [], []
     for k, t in enumerate(tasks):
         w.append((A[k] @ x - b[k])[: t.neq] * em[k][: t.neq])
         v.append((jnp.maximum(D[k] @ x - f[k], 0.0) * im[k])[: t.nin])
         act.append(active_all[k][: t.nin])
     status = jnp.maximum(jnp.max(lstat), final_st).astype(jnp.int32)
-    return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank)
+    return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank, working)
+
+
+def _slot_mask(slots, m):
+    return jnp.zeros(m, bool).at[jnp.maximum(slots, 0)].max(slots >= 0)
 
 
 def _independent_slots(Q, rank, G, slots, tau, changed):
