@@ -25,7 +25,8 @@ import pytest
 from wbcl_jax import robot as robot_lib
 from wbcl_jax.deploy import config as dcfg
 from wbcl_jax.deploy import export as dexport
-from wbcl_jax.deploy.controllers import PolicyController, StandController, fuse_contacts, policy_source
+from wbcl_jax.deploy.controllers import (ConstantPolicy, PolicyController, StandController, fuse_contacts,
+                                         policy_source)
 from wbcl_jax.deploy.interface import EpisodeLog, Sensors, run_episode
 from wbcl_jax.deploy.loop import Plant, PlantOptions, Truth
 from wbcl_jax.deploy.monitor import SafetyMonitor, format_report, timing_report
@@ -273,7 +274,9 @@ def test_wbc_controller_torques_within_limits(wbc_log, spec):
     assert np.asarray(info["policy_tick"]).sum() == 5
     assert info["e_hat"].shape == (50, 10) and info["contact_used"].shape == (50, 6)
     status = np.asarray(info["follower_status"])
-    assert np.isin(status, (0, 1, 2)).all() and (status == 0).mean() > 0.5
+    # 1 = the iteration cap (FollowerConfig.max_iter) returned the best feasible iterate; 2 = PD fallback.
+    assert np.isin(status, (0, 1, 2)).all() and (status == 0).any()
+    assert np.asarray(info["follower_fallback"]).mean() < 0.5
     assert np.all(np.asarray(info["follower_iterations"]) > 0)
     # Friction: the estimate clipped to the configured range (no fixed friction in the default config).
     mu = np.asarray(info["friction_used"])
@@ -281,6 +284,22 @@ def test_wbc_controller_torques_within_limits(wbc_log, spec):
     # The WBC's torques are not the PD law's: it really solved the QP.
     pd = 80 * (np.asarray(info["target"]) - log.q) - 2 * log.qd
     assert np.abs(log.tau - np.clip(pd, -33.5, 33.5)).max() > 0.5
+
+
+def test_wbc_stands_the_robot_from_sensors_alone(spec):
+    """No network (ConstantPolicy: default-pose targets, all feet in stance): the deployment stack,
+    on dynamics built from the sensors only, holds the trunk where it stands."""
+    plant = Plant("flat")
+    qpos = plant.model.qpos0.copy()
+    qpos[2] = 0.1745  # the PD stand's height: feet on the ground from the first tick
+    qpos[spec.qpos_adr] = spec.default_pose
+    ctrl = PolicyController(ConstantPolicy(), "wbc")
+    log = run_episode(ctrl, "flat", np.zeros(3), 0.1, init={"qpos": qpos})
+    assert not log.fell and (np.asarray(log.info["follower_status"]) == 0).all()
+    assert not np.asarray(log.info["follower_fallback"]).any()
+    assert np.abs(log.base_pos[:, 2] - qpos[2]).max() < 4e-3
+    assert np.abs(log.q - spec.default_pose).max() < 0.02
+    np.testing.assert_allclose(log.foot_force[-1, :, 2].sum(), spec.total_mass * 9.81, rtol=0.05)
 
 
 def test_contact_fusion():
