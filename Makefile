@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 CONFIG ?= experiments/cpu_small.json
 PYTEST_ARGS ?=
 
-.PHONY: install test test-fast train eval bench notebooks clean
+.PHONY: install test test-fast train eval deploy bench notebooks clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -25,9 +25,13 @@ test-fast: $(STAMP)
 train: $(STAMP)
 	$(BIN)/python -m wbcl_jax.train --config $(CONFIG) --out runs/$(basename $(notdir $(CONFIG)))
 
+EVAL_ARGS ?=
 eval: $(STAMP)
-	@test -f wbcl_jax/eval.py || { echo "make eval: wbcl_jax.eval is not written yet (issue 6)"; exit 1; }
-	$(BIN)/python -m wbcl_jax.eval --experiment all
+	$(BIN)/python -m wbcl_jax.eval --experiment all --out runs/eval $(EVAL_ARGS)
+
+DEPLOY_ARGS ?= --scene flat --checkpoint runs/cpu_small --duration 2 --command 0.5 0 0
+deploy: $(STAMP)
+	$(BIN)/python -m wbcl_jax.deploy $(DEPLOY_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_env.py --quick
@@ -35,8 +39,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_follower.py --quick
 
 notebooks: $(STAMP)
-	@test -f tests/test_notebooks.py || { echo "make notebooks: the notebooks are not written yet (issue 7)"; exit 1; }
-	$(BIN)/python -m pytest tests/test_notebooks.py
+	$(BIN)/python -m pytest -q tests/test_notebooks.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
