@@ -130,7 +130,8 @@ def main(argv=None):
     print(f"## Deployment loop on the CPU ({res['machine']['date']}, jax {jax.__version__}, mujoco "
           f"{mujoco.__version__}, XLA threads: {a.threads}, load avg {res['load_avg_start'][0]:.1f})\n")
     print(markdown_table(rows, ["what", "n", "p50 ms", "p99 ms", "max ms", "over 2 ms"]))
-    print(f"\nWBC solver over the episode: {res['wbc_solver']}; compile + warm-up {res['wbc_compile_and_warmup_s']:.1f} s")
+    print(f"\nWBC solver over the episode: {res['wbc_solver']}; "
+          f"compile + warm-up {res['wbc_compile_and_warmup_s']:.1f} s")
     p99 = rows[1]["p99 ms"]
     print(f"\nfollower tick p99 {p99:.3f} ms against the 0.5 ms target: {'met' if p99 < 0.5 else 'NOT met'}\n")
     print(markdown_table(rt, ["follower", "ticks", "simulated s", "wall s", "achieved Hz", "overrun ticks",

@@ -263,7 +263,8 @@ def test_policy_rate_and_observation_match_the_env(policy, flat_env):
                               jnp.asarray(c, jnp.float32), jnp.asarray(last_action, jnp.float32))
     np.testing.assert_allclose(ctrl._history[-1], np.asarray(ref), atol=1e-5)
     # History: oldest first; the first observation was tiled k+1 times at the first policy tick.
-    assert np.allclose(ctrl._history[0], ctrl._history[k1 - 5]) and not np.allclose(ctrl._history[-1], ctrl._history[-2])
+    assert np.allclose(ctrl._history[0], ctrl._history[k1 - 5])
+    assert not np.allclose(ctrl._history[-1], ctrl._history[-2])
 
 
 def test_wbc_controller_torques_within_limits(wbc_log, spec):

@@ -22,7 +22,7 @@ EPILOG = """\
 examples:
   python -m wbcl_jax.deploy --scene flat --checkpoint checkpoints/flat --duration 10 --command 0.5 0 0
   python -m wbcl_jax.deploy --checkpoint runs/flat --config experiments/deploy/sand.toml --follower wbc
-  python -m wbcl_jax.deploy --checkpoint runs/flat --export out/flat   # writes policy.zip + follower.zip, runs from them
+  python -m wbcl_jax.deploy --checkpoint runs/flat --export out/flat   # policy.zip + follower.zip, then runs them
   python -m wbcl_jax.deploy --checkpoint out/flat/policy.zip --follower out/flat/follower.zip --realtime
   python -m wbcl_jax.deploy --stand --duration 2                      # no policy: PD stand, checks the plant
 
@@ -141,8 +141,9 @@ def main(argv=None) -> int:
         v = log.base_lin_vel_body[len(log) // 2:]
         print(f"mean body velocity over the second half: vx {v[:, 0].mean():+.3f} m/s, vy {v[:, 1].mean():+.3f} m/s")
     if "follower_fallback" in log.info:
+        kinds, counts = np.unique(log.info["follower_status"], return_counts=True)
         print(f"follower: {int(np.sum(log.info['follower_fallback']))} PD fallbacks, "
-              f"status counts {dict(zip(*[a.tolist() for a in np.unique(log.info['follower_status'], return_counts=True)]))}")
+              f"status counts {dict(zip(kinds.tolist(), counts.tolist()))} (0 ok, 1 iteration cap, 2 numerical)")
     if args.log:
         arrays = {k: getattr(log, k) for k in ("t", "base_pos", "base_quat", "base_lin_vel_world", "base_lin_vel_body",
                                                "base_ang_vel_body", "q", "qd", "tau", "foot_pos", "foot_contact",

@@ -102,7 +102,8 @@ def policy_source(policy):
         if p.is_file():
             return ExportedPolicy.load(p)
         return CheckpointPolicy(Policy.from_checkpoint(p))
-    raise TypeError(f"policy: expected a Policy, an ExportedPolicy, a checkpoint dir or an export file, got {type(policy)}")
+    raise TypeError(f"policy: expected a Policy, an ExportedPolicy, a checkpoint dir or an export file, "
+                    f"got {type(policy)}")
 
 
 # ---------------------------------------------------------------------------------- followers
@@ -388,4 +389,5 @@ class StandController:
         return np.clip(self.kp * (self.q0 - sensors.q) - self.kd * sensors.qd, -self.tau_max, self.tau_max)
 
 
-__all__ = ["PolicyController", "StandController", "CheckpointPolicy", "ConstantPolicy", "policy_source", "fuse_contacts"]
+__all__ = ["PolicyController", "StandController", "CheckpointPolicy", "ConstantPolicy", "policy_source",
+           "fuse_contacts"]
