@@ -37,7 +37,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_env.py --quick
 	$(BIN)/python benchmarks/bench_hqp.py --quick
 	$(BIN)/python benchmarks/bench_follower.py --quick
-	$(BIN)/python benchmarks/bench_deploy.py --quick
+	$(BIN)/python benchmarks/bench_deploy.py --seconds 0.5 --realtime-seconds 0.5
 
 notebooks: $(STAMP)
 	$(BIN)/python -m pytest -q tests/test_notebooks.py
