@@ -50,6 +50,12 @@ class GaitConfig:
         return self
 
 
+def start_time(cfg: GaitConfig) -> float:
+    """Gait time of the first double-support window (tripod A just down, B about to lift):
+    a gait started here begins with every foot on the ground."""
+    return (1.0 - cfg.duty) * cfg.period
+
+
 def leg_phase(cfg: GaitConfig, t):
     """(..., 6) local phase in [0, 1) of each leg at gait time t (any shape)."""
     t = jnp.asarray(t)[..., None]

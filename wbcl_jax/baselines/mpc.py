@@ -76,11 +76,23 @@ class QPResult(NamedTuple):
     converged: jax.Array  # () bool
 
 
+class QPProblem(NamedTuple):
+    """min 1/2 x^T H x + g^T x s.t. Gb[p] x[p] <= hb[p] (x in units of force_scale)."""
+
+    H: jax.Array  # (n, n)
+    g: jax.Array  # (n,)
+    Gb: jax.Array  # (P, r, 3)
+    hb: jax.Array  # (P, r)
+
+
 class MPCResult(NamedTuple):
     forces: jax.Array  # (N, 6, 3) world-frame foot forces [N]
     states: jax.Array  # (N, 13) predicted x_1 .. x_N
     ref: jax.Array  # (N, 13) reference x_1 .. x_N
     qp: QPResult
+    problem: QPProblem  # the QP that was solved (for checks; cheap to return)
+    stance: jax.Array  # (N, 6) bool schedule the plan assumed
+    feet: jax.Array  # (N, 6, 3) foot positions it assumed
 
 
 def skew(v):
@@ -203,8 +215,8 @@ def solve_box_qp(H, g, Gb, hb, iters: int = 40, tol: float = 1e-9) -> QPResult:
     Primal-dual interior point, Mehrotra predictor-corrector, infeasible start (x = 0, s = z = 1).
     Newton system reduced to (H + G^T (z/s) G) dx = ..., whose G^T D G part is block-diagonal (3x3
     per block); one Cholesky per iteration serves both the predictor and the corrector. Stops when
-    the stationarity and feasibility residuals and the complementarity gap are below ``tol``
-    (relative), or after ``iters`` iterations (``converged`` False).
+    the stationarity and feasibility residuals and every complementarity product s_i z_i are below
+    ``tol`` (relative to 1 + max|g|, 1 + max|h|), or after ``iters`` iterations (``converged`` False).
     """
     n = H.shape[0]
     P, r, b = Gb.shape
@@ -252,8 +264,8 @@ def solve_box_qp(H, g, Gb, hb, iters: int = 40, tol: float = 1e-9) -> QPResult:
         a = 0.99 * jnp.minimum(max_step(s, ds), max_step(z, dz))
         x, s, z = x + a * dx, s + a * ds, z + a * dz
         rd, rp = residuals(x, s, z)
-        gap = jnp.sum(s * z) / (P * r)
-        done = (jnp.max(jnp.abs(rd)) < tol * sc_d) & (jnp.max(jnp.abs(rp)) < tol * sc_p) & (gap < tol)
+        done = (jnp.max(jnp.abs(rd)) < tol * sc_d) & (jnp.max(jnp.abs(rp)) < tol * sc_p) \
+            & (jnp.max(s * z) < tol * sc_d)
         return x, s, z, it + 1, done
 
     x0 = jnp.zeros(n, dtype)
@@ -261,6 +273,17 @@ def solve_box_qp(H, g, Gb, hb, iters: int = 40, tol: float = 1e-9) -> QPResult:
     z0 = jnp.ones((P, r), dtype)
     x, s, z, it, done = jax.lax.while_loop(cond, step, (x0, s0, z0, jnp.zeros((), jnp.int32), jnp.zeros((), bool)))
     return QPResult(x=x, z=z, s=s, iterations=it, converged=done)
+
+
+def kkt_residuals(H, g, Gb, hb, qp: QPResult):
+    """Optimality of a ``solve_box_qp`` result: (stationarity |H x + g + G^T z|_inf,
+    primal violation max(G x - h, 0), dual violation max(-z, 0), complementarity max |z (h - G x)|)."""
+    gx = _bmul(Gb, qp.x)
+    stat = jnp.max(jnp.abs(H @ qp.x + g + _bmulT(Gb, qp.z)))
+    prim = jnp.max(jnp.maximum(gx - hb, 0.0))
+    dual = jnp.max(jnp.maximum(-qp.z, 0.0))
+    comp = jnp.max(jnp.abs(qp.z * (hb - gx)))
+    return stat, prim, dual, comp
 
 
 def solve_mpc(cfg: MPCConfig, srb: SRBParams, x0, cmd, z_des, feet, stance) -> MPCResult:
@@ -272,7 +295,8 @@ def solve_mpc(cfg: MPCConfig, srb: SRBParams, x0, cmd, z_des, feet, stance) -> M
     U = qp.x * cfg.force_scale
     states = jnp.einsum("kij,j->ki", Phi, x0) + jnp.einsum("kij,j->ki", Gam, qp.x)
     return MPCResult(forces=U.reshape(cfg.horizon, 6, 3), states=states, ref=ref,
-                     qp=qp._replace(z=jnp.where(mask, qp.z, 0.0)))
+                     qp=qp._replace(z=jnp.where(mask, qp.z, 0.0)), problem=QPProblem(H, g, Gb, hb),
+                     stance=stance, feet=feet)
 
 
 def horizon_feet(gcfg: G.GaitConfig, mcfg: MPCConfig, t_gait, walking, feet_now, footholds):

@@ -61,6 +61,7 @@ class MPCWBCConfig:
     joint_kd: float = 2.0  # N m s/rad
     body_height: float = 0.18  # m, trunk-origin height target (default pose stands at 0.179)
     stand_speed: float = 0.02  # |command| below this (m/s, rad/s): stand on all six feet
+    settle_time: float = 0.2  # s after reset on all six feet before the gait may start
     # Base PD on top of the MPC feed-forward [1/s^2, 1/s]: height, roll/pitch, velocity, yaw rate.
     kp_height: float = 100.0
     kd_height: float = 20.0
@@ -273,12 +274,26 @@ class MPCWBCController:
         return (self.srb, self.com_offset, self.nominal_xy, self.q_hold, tj, base_pos, t_gait, self.walking,
                 jnp.asarray(contact), jnp.asarray(self.lift_pos), self.plan.forces, self.plan_t0, cmd_j, warm)
 
+    @property
+    def control_dt(self) -> float:
+        return self.config.control_dt
+
+    def episode_info(self) -> dict:
+        """Per-episode solver statistics (``run_episode`` copies them into ``EpisodeLog.info``)."""
+        i = self.info
+        return {"mpc_solves": np.asarray(i.get("mpc_solves", 0)), "wbc_solves": np.asarray(i.get("wbc_solves", 0)),
+                "mpc_iterations": np.asarray(i.get("mpc_iterations", []), int),
+                "mpc_converged": np.asarray(i.get("mpc_converged", []), bool),
+                "hqp_status": np.asarray(i.get("hqp_status", []), int),
+                "hqp_iterations": np.asarray(i.get("hqp_iterations", []), int),
+                "tau_qp_max": np.asarray(i.get("tau_qp_max", []), float)}
+
     # -- Controller protocol ------------------------------------------------------------------
     def reset(self, sensors) -> None:
         c = self.config
         self.odo = O.init(self.model, self.data, self.spec, c.odometry, sensors)
         self.walking = False
-        self.t_start = float(sensors.t)
+        self.t_start = self.t_reset = float(sensors.t)
         self.ticks = 0
         self.plan = None
         self.plan_stance = None
@@ -286,7 +301,7 @@ class MPCWBCController:
         self.prev_sched = np.ones(6, bool)
         self.lift_pos = None
         self.hold = None  # (tau, q, qd, qdd, t) of the last WBC solve, for the ticks in between
-        self.info = {"mpc_solves": 0, "mpc_iterations": [], "mpc_converged": [], "hqp_status": [], "hqp_iterations": [],
+        self.info = {"mpc_solves": 0, "mpc_iterations": [], "mpc_converged": [], "hqp_status": [], "hqp_iterations": [], "tau_qp_max": [],
                      "wbc_solves": 0}
 
     def __call__(self, sensors, command) -> np.ndarray:
@@ -300,9 +315,10 @@ class MPCWBCController:
             self.ticks += 1
             return self._between(sensors, t)
         terms = terms_mujoco(self.model, self.data, self.spec, refresh=False)
-        moving = np.abs(cmd).max() > c.stand_speed
+        moving = np.abs(cmd).max() > c.stand_speed and t - self.t_reset >= c.settle_time
         if moving and not self.walking:
-            self.walking, self.t_start = True, t
+            # start the cycle at the double-support window before tripod B lifts off
+            self.walking, self.t_start = True, t - G.start_time(c.gait)
             self.prev_sched = np.ones(6, bool)
             self.plan = None  # replan on the new schedule
         t_gait = t - self.t_start
@@ -344,6 +360,7 @@ class MPCWBCController:
         self.info["wbc_solves"] += 1
         self.info["hqp_status"].append(int(out.status))
         self.info["hqp_iterations"].append(np.asarray(out.iterations))
+        self.info["tau_qp_max"].append(float(np.abs(np.asarray(out.x[T.TAU])).max()))
         return tau
 
     def _between(self, sensors, t):
