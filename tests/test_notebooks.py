@@ -2,8 +2,9 @@
 
 Execution uses a kernel spec written for this interpreter (``sys.executable``), so the notebooks
 run in the same environment as the tests whatever ``python`` on the PATH is. The kernel gets
-``WBCL_NOTEBOOK_SMALL=1`` (the notebooks shrink their settings), ``JAX_PLATFORMS=cpu`` and
-``MUJOCO_GL=egl`` unless already set. After the notebook, a probe cell prints a few of its
+``WBCL_NOTEBOOK_SMALL=1`` (the notebooks shrink their settings), ``JAX_PLATFORMS=cpu``,
+``MUJOCO_GL=egl``, ``XLA_FLAGS=--xla_backend_optimization_level=0`` unless already set, and a JAX
+compilation cache shared by the four kernels. After the notebook, a probe cell prints a few of its
 variables as JSON; each notebook's last cell asserts what the notebook claims and sets
 ``NOTEBOOK_OK``.
 """
@@ -69,7 +70,10 @@ def kernel_manager_factory(tmp_path_factory):
     cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(tmp_path_factory.mktemp("jax_cache"))
     env = {"WBCL_NOTEBOOK_SMALL": "1", "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1",
-           "JAX_COMPILATION_CACHE_DIR": cache}
+           "JAX_COMPILATION_CACHE_DIR": cache,
+           # XLA's CPU backend at optimisation level 0 compiles ~40% faster and runs ~3x slower:
+           # the right trade for these tiny settings, where compiling is nearly all the time.
+           "XLA_FLAGS": os.environ.get("XLA_FLAGS", "--xla_backend_optimization_level=0")}
     (spec_dir / "kernel.json").write_text(json.dumps({
         "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
         "display_name": "wbcl_jax tests", "language": "python", "env": env}))

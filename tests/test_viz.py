@@ -54,6 +54,8 @@ def test_camera_choices_and_sizes(flat_model):
     near = viz.render_frames(flat_model, q, width=160, height=120)
     far = viz.render_frames(flat_model, q, width=160, height=120, camera=cam)
     assert np.abs(near.astype(float) - far.astype(float)).mean() > 2.0  # another viewpoint
+    flat_light = viz.render_frames(flat_model, q, width=160, height=120, shadows=False, reflections=False)
+    assert np.abs(near.astype(float) - flat_light.astype(float)).max() > 30  # the shadows were drawn
     wide = viz.render_frames(flat_model, q, width=800, height=96)  # beyond the MJCF's 640 px offscreen buffer
     assert wide.shape == (1, 96, 800, 3)
     with pytest.raises(ValueError, match="no camera"):
@@ -88,9 +90,13 @@ def test_save_video_gif_without_ffmpeg_and_mp4(tmp_path, monkeypatch):
         viz.save_video(frames, tmp_path / "c.avi")
 
 
-def test_rollout_records_and_frames_follow_the_robot(flat_env):
+def test_rollout_records_and_frames_follow_the_robot(flat_env, flat_fns):
+    import jax
+
     act = viz.random_act_fn(0.6)
-    roll = viz.rollout(flat_env, 12, num_envs=2, act_fn=act, rng=3)
+    reset, _ = flat_fns  # the suite's compiled reset (shared with test_env)
+    s0 = reset(jax.random.split(jax.random.PRNGKey(3), 2))
+    roll = viz.rollout(flat_env, 12, act_fn=act, rng=3, state=s0)
     assert roll.qpos.shape == (13, 2, 25) and roll.qvel.shape == (13, 2, 24)
     assert roll.obs["state"].shape == (13, 2, 64) and roll.obs["estimator_target"].shape == (13, 2, 10)
     assert roll.action.shape == (12, 2, 18) and roll.reward.shape == (12, 2) and roll.done.shape == (12, 2)
@@ -99,8 +105,9 @@ def test_rollout_records_and_frames_follow_the_robot(flat_env):
     spec = flat_env.spec
     moved = np.abs(roll.qpos[-1, :, spec.qpos_adr] - roll.qpos[0, :, spec.qpos_adr]).max()
     assert moved > 0.05  # the random targets move the joints
-    q1 = viz.rollout_qpos(flat_env, 12, env_index=1, num_envs=2, act_fn=act, rng=3)  # cached program
+    q1 = viz.rollout_qpos(flat_env, 12, env_index=1, act_fn=act, rng=3, state=s0)  # cached program
     np.testing.assert_array_equal(q1, roll.qpos[:, 1])
+    assert np.abs(roll.qpos[0] - np.asarray(s0.pipeline_state.qpos)).max() == 0  # started from the given state
     frames = viz.render_frames(flat_env.mj_model, q1[::6], width=240, height=160)
     assert frames.shape == (3, 160, 240, 3)
     assert np.abs(frames[0].astype(float) - frames[-1].astype(float)).mean() > 1.0
@@ -147,6 +154,17 @@ def test_training_curves_and_timeseries_write_pngs(tmp_path):
     assert [line.get_label() for line in fig.axes[0].lines[:2]] == ["sin", "cos"]
     with pytest.raises(ValueError, match="samples"):
         viz.plot_timeseries(t, {"bad": np.zeros(3)})
+
+
+def test_egl_chosen_when_mujoco_was_imported_first():
+    """mujoco imported with MUJOCO_GL unset picks GLFW (needs a display); viz switches its renderers to EGL."""
+    code = ("import mujoco, numpy as np\nfrom wbcl_jax import robot, viz\nm = robot.load_model('flat')\n"
+            "q = np.zeros(m.nq); q[2], q[3] = 0.18, 1.0\nf = viz.render_frames(m, q, width=64, height=48)\n"
+            "print(f.shape, f.std() > 5)")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "PYOPENGL_PLATFORM")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "(1, 48, 64, 3) True"
 
 
 def test_mujoco_gl_default_respects_the_user():

@@ -94,13 +94,15 @@ def _camera(model, camera, track_body):
 
 
 def render_frames(model: mujoco.MjModel, qpos_seq, *, width: int = 480, height: int = 320, camera=None,
-                  track_body: str | int = "trunk", scene_option: mujoco.MjvOption | None = None) -> np.ndarray:
+                  track_body: str | int = "trunk", scene_option: mujoco.MjvOption | None = None,
+                  shadows: bool = True, reflections: bool = True) -> np.ndarray:
     """Renders each qpos of ``qpos_seq`` ((T, nq) or (nq,)) offscreen; returns (T, height, width, 3) uint8.
 
     ``camera``: None (a tracking camera on ``track_body``, see :func:`tracking_camera`), the name or
     id of a camera in the model, or an ``MjvCamera``. Only positions are set (kinematics are
     recomputed per frame), so any qpos source works: MJX rollouts, logs, hand-made poses. The
-    model's offscreen buffer is enlarged if the requested size exceeds it.
+    model's offscreen buffer is enlarged if the requested size exceeds it. ``shadows=False``
+    renders ~6x faster on a software OpenGL (Mesa llvmpipe: ~0.2 s a frame with shadows).
     """
     qpos_seq = np.asarray(qpos_seq, np.float64)
     if qpos_seq.ndim == 1:
@@ -116,6 +118,8 @@ def render_frames(model: mujoco.MjModel, qpos_seq, *, width: int = 480, height: 
     cam = _camera(model, camera, track_body)
     frames = np.empty((qpos_seq.shape[0], height, width, 3), np.uint8)
     renderer = mujoco.Renderer(model, height=height, width=width)
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(shadows)
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(reflections)
     try:
         for i, q in enumerate(qpos_seq):
             data.qpos[:] = q
@@ -259,10 +263,12 @@ _ZERO_ACT: ActFn | None = None
 
 
 def rollout(env, n_steps: int, *, num_envs: int = 1, act_fn: ActFn | None = None, rng: int | Any = 0,
-            obs_keys: Sequence[str] = ("state", "estimator_target")) -> Rollout:
+            obs_keys: Sequence[str] = ("state", "estimator_target"), state=None) -> Rollout:
     """Runs ``n_steps`` policy steps of ``num_envs`` copies of an MJX env (``HexapodEnv``) in one
     jitted ``lax.scan``. ``act_fn(obs, key)`` maps the batched observation dict to (E, 18) actions
-    (default: zeros). Compiled programs are cached per (env, act_fn, n_steps, num_envs)."""
+    (default: zeros). ``state``: a batched env state to start from (e.g. a previous rollout's end,
+    or one from your own jitted reset) instead of resetting ``num_envs`` envs. Compiled programs
+    are cached per (env, act_fn, n_steps, num_envs)."""
     import jax
 
     global _ZERO_ACT
@@ -272,10 +278,9 @@ def rollout(env, n_steps: int, *, num_envs: int = 1, act_fn: ActFn | None = None
     key = jax.random.PRNGKey(rng) if isinstance(rng, (int, np.integer)) else rng
     k_reset, k_roll = jax.random.split(key)
     obs_keys = tuple(obs_keys)
+    if state is not None:
+        num_envs = int(jax.tree_util.tree_leaves(state.obs)[0].shape[0])
     ck = (id(env), id(act_fn), int(n_steps), int(num_envs), obs_keys)
-    if id(env) not in _RESET_CACHE:  # the reset program is shared by every act_fn and length
-        _RESET_CACHE[id(env)] = (env, jax.jit(jax.vmap(env.reset)))
-    reset = _RESET_CACHE[id(env)][1]
     if ck not in _ROLLOUT_CACHE:
         step = jax.vmap(env.step)
 
@@ -293,7 +298,11 @@ def rollout(env, n_steps: int, *, num_envs: int = 1, act_fn: ActFn | None = None
 
         _ROLLOUT_CACHE[ck] = (env, act_fn, jax.jit(run))  # env, act_fn kept alive: their ids stay unique
     run = _ROLLOUT_CACHE[ck][2]
-    s0 = reset(jax.random.split(k_reset, num_envs))
+    if state is None:
+        if id(env) not in _RESET_CACHE:  # the reset program is shared by every act_fn and length
+            _RESET_CACHE[id(env)] = (env, jax.jit(jax.vmap(env.reset)))
+        state = _RESET_CACHE[id(env)][1](jax.random.split(k_reset, num_envs))
+    s0 = state
     first, (rec, actions, reward, done, metrics) = jax.device_get(run(s0, k_roll))
 
     def cat(a0, seq):
