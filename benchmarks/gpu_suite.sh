@@ -13,6 +13,6 @@ run() { local name=$1 cap=$2; shift 2
   echo "=== $name took $((SECONDS - t0)) s"; }
 run env 200 python3 benchmarks/bench_env.py --no-reset-variant --steps 25 --out "$OUT/bench_env.json"
 run hqp 75 python3 benchmarks/bench_hqp.py --budget 45 --out "$OUT/bench_hqp.json"
-run follower 90 python3 benchmarks/bench_follower.py --envs 4096 --out "$OUT/bench_follower.json"
+run follower 240 python3 benchmarks/bench_follower.py --envs 4096 --out "$OUT/bench_follower.json"
 run variants 70 python3 benchmarks/bench_env.py --variants --out "$OUT/bench_env_variants.json"
 run train 120 python3 benchmarks/bench_train.py --num-envs 4096 --followers pd --iterations 3 --no-walk --out "$OUT/bench_train.json"
