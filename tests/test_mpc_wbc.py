@@ -2,6 +2,10 @@
 (MPC + HQP whole-body controller) standing and walking in MuJoCo's C engine."""
 
 import os
+import subprocess
+import sys
+import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -21,28 +25,6 @@ from wbcl_jax.robot import load_model, robot_spec
 GC = G.GaitConfig()
 TRIPOD_A = list(G.TRIPOD_A)
 TRIPOD_B = list(G.TRIPOD_B)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_core():
-    """Run this module's XLA threads on one core. On a shared, oversubscribed 2-core machine the
-    CPU client's two threads wait on each other: a whole-body solve took ~200 ms median unpinned
-    and ~16 ms pinned (same build). All threads of the process are pinned and restored after."""
-    tids = [int(t) for t in os.listdir("/proc/self/task")]
-    old = {}
-    cpu = min(os.sched_getaffinity(0))
-    for t in tids:
-        try:
-            old[t] = os.sched_getaffinity(t)
-            os.sched_setaffinity(t, {cpu})
-        except OSError:  # a thread that ended meanwhile
-            pass
-    yield
-    for t, mask in old.items():
-        try:
-            os.sched_setaffinity(t, mask)
-        except OSError:
-            pass
 
 
 # --- gait -------------------------------------------------------------------------------------
@@ -318,14 +300,71 @@ def controller():
     return MPCWBCController(config=MPCWBCConfig())
 
 
-@pytest.fixture(scope="module")
-def stand_log(controller):
-    return run_episode(controller, "flat", np.zeros(3), 2.0)
+EPISODES = {"stand": (0.0, 2.0), "walk": (0.3, 3.0)}  # (forward command m/s, duration s)
+LOG_FIELDS = ("t", "base_pos", "base_lin_vel_body", "base_ang_vel_body", "tau", "foot_contact")
+
+
+def _idlest_cpu() -> int:
+    """The allowed CPU with the most idle time over 0.2 s (from /proc/stat)."""
+    def idle():
+        out = {}
+        for line in open("/proc/stat"):
+            f = line.split()
+            if f[0].startswith("cpu") and f[0] != "cpu":
+                out[int(f[0][3:])] = int(f[4])
+        return out
+    allowed = os.sched_getaffinity(0)
+    a = idle()
+    time.sleep(0.2)
+    b = idle()
+    return max(allowed, key=lambda c: b.get(c, 0) - a.get(c, 0))
+
+
+def _run_episodes(out_dir):
+    """(In a child process.) Both closed-loop episodes with one controller; logs to out_dir."""
+    c = MPCWBCController(config=MPCWBCConfig())
+    for name, (vx, T) in EPISODES.items():
+        t0 = time.perf_counter()
+        log = run_episode(c, "flat", np.array([vx, 0.0, 0.0]), T)
+        wall = time.perf_counter() - t0
+        np.savez(os.path.join(out_dir, name + ".npz"), fell=log.fell, wall=wall,
+                 tick_median=np.median(log.tick_time), **{k: getattr(log, k) for k in LOG_FIELDS},
+                 **{"info_" + k: v for k, v in log.info.items()})
 
 
 @pytest.fixture(scope="module")
-def walk_log(controller, stand_log):
-    return run_episode(controller, "flat", np.array([0.3, 0.0, 0.0]), 3.0)
+def episodes(tmp_path_factory):
+    """The closed-loop episodes, run in a child process pinned to one CPU from its start.
+
+    Why a child: on this shared 2-core machine, XLA's CPU thread pool (sized when the backend
+    starts) syncs its two threads on every small op; with another job on one core a whole-body
+    tick took ~410 ms median, against ~4 ms when the process had a single CPU from the start
+    (pinning threads afterwards did not help: the pool keeps two threads)."""
+    out = tmp_path_factory.mktemp("mpc_wbc_episodes")
+    cpu = _idlest_cpu()
+    code = (f"import os, sys; os.sched_setaffinity(0, {{{cpu}}}); sys.path.insert(0, {os.path.dirname(__file__)!r}); "
+            f"import test_mpc_wbc as t; t._run_episodes({str(out)!r})")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    logs = {}
+    for name in EPISODES:
+        z = np.load(out / f"{name}.npz")
+        logs[name] = types.SimpleNamespace(
+            **{k: z[k] for k in LOG_FIELDS}, fell=bool(z["fell"]), wall=float(z["wall"]),
+            tick_median=float(z["tick_median"]),
+            info={k[5:]: z[k] for k in z.files if k.startswith("info_")})
+    return logs
+
+
+@pytest.fixture(scope="module")
+def stand_log(episodes):
+    return episodes["stand"]
+
+
+@pytest.fixture(scope="module")
+def walk_log(episodes):
+    return episodes["walk"]
 
 
 def _solver_healthy(log, c):

@@ -29,6 +29,11 @@ class GaitConfig:
     period: float = 0.6  # s, one full cycle (each tripod swings once)
     duty: float = 0.55  # stance fraction of a leg's cycle; > 0.5 gives a double-support window
     step_height: float = 0.04  # m, apex of the swing foot above the straight lift-off/touch-down line
+    # m, the swing foot also bulges outward (away from the trunk) by this much at mid-swing: a
+    # straight lift at the nominal stance width passes close to the straight-knee singularity
+    # (smallest singular value of the leg Jacobian 0.014 m/rad, against 0.064 standing), where
+    # modest foot accelerations needed the full motor torque.
+    swing_out: float = 0.03
     raibert_gain: float = 0.03  # s, foothold feedback on the velocity error, p += k (v - v_cmd)
     max_step: float = 0.12  # m, the foothold stays within this distance of the nominal foot position
 
@@ -89,12 +94,13 @@ def next_liftoff(cfg: GaitConfig, t):
     return jnp.mod(1.0 - phi, 1.0) * cfg.period
 
 
-def swing_trajectory(p0, pf, s, swing_time, height):
+def swing_trajectory(p0, pf, s, swing_time, height, lateral=None):
     """World-frame swing-foot reference at progress s: (pos, vel, acc), each (..., 3).
 
     Horizontal: quintic smoothstep from lift-off p0 to foothold pf (zero velocity and
     acceleration at both ends, so the foot lands without horizontal speed). Vertical: the
     same blend of the end heights plus a raised cosine bump of ``height``, h (1 - cos 2 pi s) / 2.
+    ``lateral`` (..., 3), optional: a horizontal offset added with the same bump (outward bulge).
     ``s`` (...,), ``p0``/``pf`` (..., 3); derivatives are with respect to time (ds/dt = 1/T_sw).
     """
     s = jnp.clip(jnp.asarray(s), 0.0, 1.0)[..., None]
@@ -102,14 +108,16 @@ def swing_trajectory(p0, pf, s, swing_time, height):
     db = 30.0 * s**2 * (1.0 - s) ** 2
     ddb = 60.0 * s * (1.0 - s) * (1.0 - 2.0 * s)
     w = 2.0 * jnp.pi
-    bump = 0.5 * height * (1.0 - jnp.cos(w * s))
-    dbump = 0.5 * height * w * jnp.sin(w * s)
-    ddbump = 0.5 * height * w**2 * jnp.cos(w * s)
-    ez = jnp.array([0.0, 0.0, 1.0])
+    bump = 0.5 * (1.0 - jnp.cos(w * s))  # 0 at both ends, 1 at mid-swing
+    dbump = 0.5 * w * jnp.sin(w * s)
+    ddbump = 0.5 * w**2 * jnp.cos(w * s)
+    offset = height * jnp.array([0.0, 0.0, 1.0])
+    if lateral is not None:
+        offset = offset + lateral
     d = pf - p0
-    pos = p0 + b * d + bump * ez
-    vel = (db * d + dbump * ez) / swing_time
-    acc = (ddb * d + ddbump * ez) / swing_time**2
+    pos = p0 + b * d + bump * offset
+    vel = (db * d + dbump * offset) / swing_time
+    acc = (ddb * d + ddbump * offset) / swing_time**2
     return pos, vel, acc
 
 

@@ -100,6 +100,9 @@ class TickOut(NamedTuple):
     status: jax.Array  # () HQP status
     iterations: jax.Array  # (L + 1,) active-set iterations per level and of the minimum-norm level
     warm: hqp.HQPWarmStart
+    p_swing: jax.Array  # (6, 3) swing-foot reference positions (world; meaningful for swing feet)
+    a_swing: jax.Array  # (6, 3) commanded swing-foot accelerations (feed-forward + PD)
+    a_base: jax.Array  # (6,) commanded base acceleration (MuJoCo coordinates)
 
 
 def _x64():
@@ -192,7 +195,9 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
     a_base = jnp.concatenate([a_lin, R.T @ alpha_w])
     # swing feet: trajectory from the lift-off point to the Raibert foothold
     fh = footholds(cfg, nominal_xy, t_gait, walking, base_pos, rpy[2], v, cmd)
-    p_ref, v_ref, a_ref = G.swing_trajectory(lift_pos, fh, s_sw, gc.swing_time, gc.step_height)
+    side = jnp.sign(nominal_xy[:, 1])  # +1 left legs, -1 right legs (trunk frame)
+    lateral = jnp.einsum("ij,fj->fi", Rz, jnp.stack([jnp.zeros(6, dt), side * gc.swing_out, jnp.zeros(6, dt)], -1))
+    p_ref, v_ref, a_ref = G.swing_trajectory(lift_pos, fh, s_sw, gc.swing_time, gc.step_height, lateral)
     v_foot = (terms.J @ terms.qvel).reshape(6, 3)
     a_sw = a_ref + cfg.kp_swing * (p_ref - terms.foot_pos) + cfg.kd_swing * (v_ref - v_foot)
     # tasks in x = [qdd, F, tau], then reduced onto u = [qdd_j, F / force_scale]
@@ -209,7 +214,8 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
     red = T.eliminate_dynamics(terms, stance, cfg.force_scale)
     levels = [T.merge([t2, t3]), T.merge([t5, t6]), T.merge([base, sw]), frc]
     levels = [T.reduce_task(t, red) for t in levels]
-    return levels, red, stance, F
+    refs = {"p_swing": p_ref, "a_swing": a_sw, "a_base": a_base}
+    return levels, red, stance, F, refs
 
 
 def wbc_tick(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nominal_xy, q_hold,
@@ -217,7 +223,7 @@ def wbc_tick(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nom
              warm) -> TickOut:
     """One whole-body control step (pure): task references from the gait and the plan, HQP, torques."""
     dt = terms.M.dtype
-    levels, red, stance, F = wbc_levels(cfg, lim, srb, com_offset, nominal_xy, terms, base_pos, t_gait, walking,
+    levels, red, stance, F, refs = wbc_levels(cfg, lim, srb, com_offset, nominal_xy, terms, base_pos, t_gait, walking,
                                         contact, lift_pos, plan_forces, plan_t0, cmd)
     res = hqp.solve(levels, warm_start=warm)
     x = red.x0 + red.N @ res.x
@@ -228,7 +234,8 @@ def wbc_tick(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nom
     tau = jnp.clip(jnp.where(ok, jnp.nan_to_num(x[T.TAU]), pd), -tmax, tmax)
     new_warm = jax.tree_util.tree_map(lambda a: a & ok, res.warm)
     its = jnp.concatenate([res.iterations, res.final_iterations[None]]).astype(jnp.int32)
-    return TickOut(tau=tau, x=x, stance=stance, f_ref=F.reshape(-1), status=res.status, iterations=its, warm=new_warm)
+    return TickOut(tau=tau, x=x, stance=stance, f_ref=F.reshape(-1), status=res.status, iterations=its, warm=new_warm,
+                   p_swing=refs["p_swing"], a_swing=refs["a_swing"], a_base=refs["a_base"])
 
 
 _CACHE: dict = {}
