@@ -129,11 +129,11 @@ def _standing_data(m, spec, rng=None):
     return d
 
 
-def _mpc_at(c, d, t_gait, walking, cmd):
+def _mpc_at(c, d, t_gait, walking, cmd, k=1.0):
     terms = terms_mujoco(c.model, d, c.spec, refresh=False)
     with _x64():
         tj = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), terms)
-        return c._mpc(c.srb, c.com_offset, c.nominal_xy, tj, jnp.asarray(d.qpos[:3].copy()), t_gait, walking,
+        return c._mpc(c.srb, c.com_offset, c.nominal_xy, tj, jnp.asarray(d.qpos[:3].copy()), t_gait, k, walking,
                       jnp.asarray(cmd, jnp.float64))
 
 
@@ -162,7 +162,8 @@ def test_mpc_solution_feasible_and_optimal(controller):
     for trial in range(3):
         d = _standing_data(c.model, c.spec, rng)
         cmd = np.array([rng.uniform(-0.5, 1.0), rng.uniform(-0.2, 0.2), rng.uniform(-1, 1)])
-        res = _mpc_at(c, d, float(rng.uniform(0, c.config.gait.period)), True, cmd)
+        k = float(c.config.gait.period_at(np.abs(cmd[0]))) / c.config.gait.period  # the cycle's time scale
+        res = _mpc_at(c, d, float(rng.uniform(0, c.config.gait.period)), True, cmd, k)
         assert bool(res.qp.converged)
         F = np.asarray(res.forces)
         st = np.asarray(res.stance)

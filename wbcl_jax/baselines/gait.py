@@ -6,8 +6,10 @@ lift-off: it swings for phi < 1 - duty and stands for the rest. With duty > 0.5 
 are down for a short double-support window between swings, so at least three feet (one whole
 tripod) always carry the robot.
 
-Every function is pure jnp (jit-able) and takes the time since the gait started; the controller
-chooses that origin (it starts the gait when a non-zero command arrives).
+Every function is pure jnp (jit-able) and takes the gait time: seconds of the *nominal* cycle
+(``period``). The cycle speeds up with the commanded speed (``period_at``): the controller advances
+the gait time by dt * period / period_at(speed), and every duration in real seconds is the
+nominal one times the time scale k = period_at(speed) / period (argument ``k`` below).
 """
 
 from __future__ import annotations
@@ -26,7 +28,9 @@ LEG_OFFSET = np.array([0.0, 0.5, 0.0, 0.5, 0.0, 0.5])
 
 @dataclasses.dataclass(frozen=True)
 class GaitConfig:
-    period: float = 0.6  # s, one full cycle (each tripod swings once)
+    period: float = 0.6  # s, one full cycle (each tripod swings once) when walking slowly
+    min_period: float = 0.4  # s, the shortest cycle (fast walking)
+    period_per_speed: float = 0.2  # s of cycle removed per m/s of commanded speed
     duty: float = 0.55  # stance fraction of a leg's cycle; > 0.5 gives a double-support window
     step_height: float = 0.04  # m, apex of the swing foot above the straight lift-off/touch-down line
     # m, the swing foot also bulges outward (away from the trunk) by this much at mid-swing: a
@@ -45,9 +49,15 @@ class GaitConfig:
     def stance_time(self) -> float:
         return self.duty * self.period
 
+    def period_at(self, speed):
+        """Cycle duration [s] at a commanded speed (|v| + yaw rate x 0.3 m, m/s)."""
+        return jnp.clip(self.period - self.period_per_speed * speed, self.min_period, self.period)
+
     def validate(self) -> "GaitConfig":
-        if not self.period > 0:
-            raise ValueError(f"GaitConfig.period must be > 0, got {self.period}")
+        if not 0 < self.min_period <= self.period:
+            raise ValueError(f"GaitConfig needs 0 < min_period <= period, got {self.min_period}, {self.period}")
+        if self.period_per_speed < 0:
+            raise ValueError("GaitConfig.period_per_speed must be >= 0")
         if not 0.5 <= self.duty < 1.0:
             raise ValueError(f"GaitConfig.duty must be in [0.5, 1) (a tripod always down), got {self.duty}")
         if self.step_height < 0 or self.max_step <= 0:
@@ -128,8 +138,9 @@ def yaw_rot(yaw):
     return jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1), jnp.stack([z, z, o], -1)], -2)
 
 
-def raibert_footholds(cfg: GaitConfig, base_xy, yaw, v_world, cmd, t_td, nominal_xy, ground_z=0.0):
+def raibert_footholds(cfg: GaitConfig, base_xy, yaw, v_world, cmd, t_td, nominal_xy, ground_z=0.0, k=1.0):
     """(6, 3) world footholds for touch-downs t_td (6,) seconds from now (Raibert heuristic).
+    ``k``: the cycle's time scale (the stance lasts k stance_time).
 
     The hip-fixed nominal point (``nominal_xy`` (6, 2), trunk frame) is carried to where the trunk
     will be at touch-down under the command (vx, vy in the yaw frame, yaw rate), then moved by
@@ -155,7 +166,7 @@ def raibert_footholds(cfg: GaitConfig, base_xy, yaw, v_world, cmd, t_td, nominal
     r_w = jnp.einsum("fij,fj->fi", R_td, nominal_xy)
     v_pt = jnp.einsum("fij,j->fi", R_td, jnp.array([vx, vy])) + wz * jnp.stack([-r_w[:, 1], r_w[:, 0]], -1)
     v_err = v_world[:2] - v_cmd_w
-    step = 0.5 * cfg.stance_time * v_pt + cfg.raibert_gain * v_err
+    step = 0.5 * k * cfg.stance_time * v_pt + cfg.raibert_gain * v_err
     n = jnp.linalg.norm(step, axis=-1, keepdims=True)
     step = step * jnp.minimum(1.0, cfg.max_step / jnp.maximum(n, 1e-9))
     xy = hip + step

@@ -299,16 +299,17 @@ def solve_mpc(cfg: MPCConfig, srb: SRBParams, x0, cmd, z_des, feet, stance) -> M
                      stance=stance, feet=feet)
 
 
-def horizon_feet(gcfg: G.GaitConfig, mcfg: MPCConfig, t_gait, walking, feet_now, footholds):
-    """Stance schedule (N, 6) and foot positions (N, 6, 3) at the start of each MPC step.
+def horizon_feet(gcfg: G.GaitConfig, mcfg: MPCConfig, t_gait, walking, feet_now, footholds, k=1.0):
+    """Stance schedule (N, 6) and foot positions (N, 6, 3) at the start of each MPC step
+    (``t_gait`` in nominal gait seconds, ``k`` the cycle's time scale: real = k nominal).
 
     A foot keeps its current position until its next lift-off; after it (or already now, for a
     swinging foot) it stands on its next foothold (one touch-down per foot fits in a horizon no
     longer than the gait cycle)."""
     tau = jnp.arange(mcfg.horizon) * mcfg.dt  # step start, relative to now
-    st = G.stance(gcfg, t_gait + tau, walking)  # (N, 6)
+    st = G.stance(gcfg, t_gait + tau / k, walking)  # (N, 6)
     swing_now = ~G.stance(gcfg, t_gait, walking)
-    lifted = (G.next_liftoff(gcfg, t_gait)[None, :] < tau[:, None] + 1e-9) | swing_now[None, :]
+    lifted = (k * G.next_liftoff(gcfg, t_gait)[None, :] < tau[:, None] + 1e-9) | swing_now[None, :]
     lifted = lifted & jnp.asarray(walking)
     feet = jnp.where(lifted[..., None], footholds[None], feet_now[None])
     return st, feet

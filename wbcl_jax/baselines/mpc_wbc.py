@@ -78,6 +78,8 @@ class MPCWBCConfig:
         self.gait.validate()
         if self.mpc.horizon * self.mpc.dt > self.gait.period + 1e-9:
             raise ValueError("MPC horizon longer than a gait cycle: one foothold per foot would not cover it")
+        if self.mpc.horizon * self.mpc.dt > self.gait.min_period + 1e-9:
+            raise ValueError("MPC horizon longer than the shortest gait cycle (gait.min_period)")
         if self.mpc_every < 1 or self.wbc_every < 1:
             raise ValueError("mpc_every and wbc_every must be >= 1")
         if self.mpc_every % self.wbc_every:
@@ -141,14 +143,13 @@ def limits_for(cfg: MPCWBCConfig, spec) -> T.Limits:
 
 # --- pure pieces (jitted once per config) -----------------------------------------------------
 
-def footholds(cfg: MPCWBCConfig, nominal_xy, t_gait, walking, base_pos, yaw, vel, cmd):
-    t_td = G.next_touchdown(cfg.gait, t_gait)
-    fh = G.raibert_footholds(cfg.gait, base_pos[:2], yaw, vel, cmd, t_td, nominal_xy)
-    return fh
+def footholds(cfg: MPCWBCConfig, nominal_xy, t_gait, k, base_pos, yaw, vel, cmd):
+    t_td = k * G.next_touchdown(cfg.gait, t_gait)  # real seconds
+    return G.raibert_footholds(cfg.gait, base_pos[:2], yaw, vel, cmd, t_td, nominal_xy, k=k)
 
 
 def mpc_step(cfg: MPCWBCConfig, srb: M.SRBParams, com_offset, nominal_xy, terms: DynamicsTerms, base_pos,
-             t_gait, walking, cmd) -> M.MPCResult:
+             t_gait, k, walking, cmd) -> M.MPCResult:
     """One MPC solve from the estimated state (trunk origin ``base_pos``, the rest from the terms)."""
     R = terms.base_rot
     rpy = M.rpy_from_rot(R)
@@ -156,14 +157,14 @@ def mpc_step(cfg: MPCWBCConfig, srb: M.SRBParams, com_offset, nominal_xy, terms:
     com = base_pos + R @ com_offset
     v_com = terms.qvel[:3] + jnp.cross(omega_w, R @ com_offset)
     x0 = jnp.concatenate([rpy, com, omega_w, v_com, jnp.array([GRAVITY], R.dtype)])
-    fh = footholds(cfg, nominal_xy, t_gait, walking, base_pos, rpy[2], terms.qvel[:3], cmd)
-    stance, feet = M.horizon_feet(cfg.gait, cfg.mpc, t_gait, walking, terms.foot_pos, fh)
+    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], terms.qvel[:3], cmd)
+    stance, feet = M.horizon_feet(cfg.gait, cfg.mpc, t_gait, walking, terms.foot_pos, fh, k)
     z_des = cfg.body_height + (R @ com_offset)[2]
     return M.solve_mpc(cfg.mpc, srb, x0, cmd, z_des, feet, stance)
 
 
 def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nominal_xy, terms: DynamicsTerms,
-               base_pos, t_gait, walking, contact, lift_pos, plan_forces, plan_t0, cmd):
+               base_pos, t_gait, k, walking, contact, lift_pos, plan_forces, plan_age, cmd):
     """The HQP levels (reduced onto u = [qdd_j, F / force_scale]), the reduction, stance and MPC forces."""
     dt = terms.M.dtype
     gc = cfg.gait
@@ -175,9 +176,9 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
     omega_b = terms.qvel[3:6]
     omega_w = R @ omega_b
     v = terms.qvel[:3]
-    # MPC forces of the current plan step (the plan started at plan_t0 of gait time)
-    k = jnp.clip(jnp.floor((t_gait - plan_t0) / cfg.mpc.dt + 1e-9).astype(jnp.int32), 0, cfg.mpc.horizon - 1)
-    F = plan_forces[k] * stance[:, None]  # (6, 3)
+    # MPC forces of the current plan step (the plan is plan_age real seconds old)
+    step = jnp.clip(jnp.floor(plan_age / cfg.mpc.dt + 1e-9).astype(jnp.int32), 0, cfg.mpc.horizon - 1)
+    F = plan_forces[step] * stance[:, None]  # (6, 3)
     com = base_pos + R @ com_offset
     # feed-forward of the plan's forces through the single rigid body
     a_ff = F.sum(0) / srb.mass - jnp.array([0.0, 0.0, GRAVITY], dt)
@@ -194,10 +195,10 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
                                     cfg.kd_yaw * (cmd[2] - omega_w[2])], dt)
     a_base = jnp.concatenate([a_lin, R.T @ alpha_w])
     # swing feet: trajectory from the lift-off point to the Raibert foothold
-    fh = footholds(cfg, nominal_xy, t_gait, walking, base_pos, rpy[2], v, cmd)
+    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], v, cmd)
     side = jnp.sign(nominal_xy[:, 1])  # +1 left legs, -1 right legs (trunk frame)
     lateral = jnp.einsum("ij,fj->fi", Rz, jnp.stack([jnp.zeros(6, dt), side * gc.swing_out, jnp.zeros(6, dt)], -1))
-    p_ref, v_ref, a_ref = G.swing_trajectory(lift_pos, fh, s_sw, gc.swing_time, gc.step_height, lateral)
+    p_ref, v_ref, a_ref = G.swing_trajectory(lift_pos, fh, s_sw, k * gc.swing_time, gc.step_height, lateral)
     v_foot = (terms.J @ terms.qvel).reshape(6, 3)
     a_sw = a_ref + cfg.kp_swing * (p_ref - terms.foot_pos) + cfg.kd_swing * (v_ref - v_foot)
     # tasks in x = [qdd, F, tau], then reduced onto u = [qdd_j, F / force_scale]
@@ -219,12 +220,12 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
 
 
 def wbc_tick(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nominal_xy, q_hold,
-             terms: DynamicsTerms, base_pos, t_gait, walking, contact, lift_pos, plan_forces, plan_t0, cmd,
+             terms: DynamicsTerms, base_pos, t_gait, k, walking, contact, lift_pos, plan_forces, plan_age, cmd,
              warm) -> TickOut:
     """One whole-body control step (pure): task references from the gait and the plan, HQP, torques."""
     dt = terms.M.dtype
-    levels, red, stance, F, refs = wbc_levels(cfg, lim, srb, com_offset, nominal_xy, terms, base_pos, t_gait, walking,
-                                        contact, lift_pos, plan_forces, plan_t0, cmd)
+    levels, red, stance, F, refs = wbc_levels(cfg, lim, srb, com_offset, nominal_xy, terms, base_pos, t_gait, k,
+                                              walking, contact, lift_pos, plan_forces, plan_age, cmd)
     res = hqp.solve(levels, warm_start=warm)
     x = red.x0 + red.N @ res.x
     ok = (res.status != hqp.STATUS_NUMERICAL) & jnp.all(jnp.isfinite(x))
@@ -277,9 +278,10 @@ class MPCWBCController:
         self._warm0 = None
         self.info: dict = {}
 
-    def _tick_args(self, tj, base_pos, t_gait, contact, cmd_j, warm):
-        return (self.srb, self.com_offset, self.nominal_xy, self.q_hold, tj, base_pos, t_gait, self.walking,
-                jnp.asarray(contact), jnp.asarray(self.lift_pos), self.plan.forces, self.plan_t0, cmd_j, warm)
+    def _tick_args(self, tj, base_pos, t, contact, cmd_j, warm):
+        return (self.srb, self.com_offset, self.nominal_xy, self.q_hold, tj, base_pos, self.t_gait, self.k,
+                self.walking, jnp.asarray(contact), jnp.asarray(self.lift_pos), self.plan.forces,
+                t - self.plan_t, cmd_j, warm)
 
     @property
     def control_dt(self) -> float:
@@ -300,7 +302,8 @@ class MPCWBCController:
         c = self.config
         self.odo = O.init(self.model, self.data, self.spec, c.odometry, sensors)
         self.walking = False
-        self.t_start = self.t_reset = float(sensors.t)
+        self.t_reset = self.t_last = float(sensors.t)
+        self.t_gait, self.k = 0.0, 1.0  # nominal gait clock and the cycle's time scale
         self.ticks = 0
         self.plan = None
         self.plan_stance = None
@@ -323,12 +326,17 @@ class MPCWBCController:
             return self._between(sensors, t)
         terms = terms_mujoco(self.model, self.data, self.spec, refresh=False)
         moving = np.abs(cmd).max() > c.stand_speed and t - self.t_reset >= c.settle_time
+        if self.walking:  # advance the nominal gait clock at the cycle's current rate
+            self.t_gait += (t - self.t_last) / self.k
         if moving and not self.walking:
             # start the cycle at the double-support window before tripod B lifts off
-            self.walking, self.t_start = True, t - G.start_time(c.gait)
+            self.walking, self.t_gait = True, G.start_time(c.gait)
             self.prev_sched = np.ones(6, bool)
             self.plan = None  # replan on the new schedule
-        t_gait = t - self.t_start
+        self.t_last = t
+        speed = float(np.hypot(cmd[0], cmd[1]) + 0.3 * abs(cmd[2]))  # 0.3 m: a foot's lever about the trunk
+        self.k = float(c.gait.period_at(speed)) / c.gait.period
+        t_gait = self.t_gait
         with _x64():
             sched = np.asarray(G.stance(c.gait, t_gait, self.walking))
             if self.walking and not moving and sched.all():
@@ -346,18 +354,19 @@ class MPCWBCController:
             replan = (self.plan is None or self.ticks % c.mpc_every == 0
                       or not np.array_equal(sched, self.plan_stance))
             if replan:
-                res = self._mpc(self.srb, self.com_offset, self.nominal_xy, tj, base_pos, t_gait, self.walking, cmd_j)
+                res = self._mpc(self.srb, self.com_offset, self.nominal_xy, tj, base_pos, t_gait, self.k,
+                                self.walking, cmd_j)
                 self.plan = res
-                self.plan_t0 = t_gait
+                self.plan_t = t
                 self.plan_stance = sched
                 self.info["mpc_solves"] += 1
                 self.info["mpc_iterations"].append(int(res.qp.iterations))
                 self.info["mpc_converged"].append(bool(res.qp.converged))
             if self.warm is None:  # an all-false warm start of the solver's own structure
-                shape = jax.eval_shape(self._tick, *self._tick_args(tj, base_pos, t_gait, self.odo.contact, cmd_j, None))
+                shape = jax.eval_shape(self._tick, *self._tick_args(tj, base_pos, t, self.odo.contact, cmd_j, None))
                 self._warm0 = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shape.warm)
                 self.warm = self._warm0
-            out = self._tick(*self._tick_args(tj, base_pos, t_gait, self.odo.contact, cmd_j, self.warm))
+            out = self._tick(*self._tick_args(tj, base_pos, t, self.odo.contact, cmd_j, self.warm))
             self.warm = out.warm
             tau = np.asarray(out.tau)
             qdd = np.asarray(out.x[6:T.NV])
