@@ -410,11 +410,19 @@ def plot_training_curves(metrics, keys: Sequence[str] | None = None, *, x: str =
     fig, axes = _figure(nrows, ncols)
     for ax, k in zip(axes.flat, keys):
         ax.plot(xs, m[k], marker="." if len(xs) < 30 else None)
-        ax.set_title(k, fontsize=9)
-        ax.set_xlabel(x.replace("_", " "), fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(keys):]:
+        _style_axis(ax, k, x.replace("_", " "))
+    return _finish_panels(fig, axes, len(keys), title, path)
+
+
+def _style_axis(ax, name, xlabel):
+    ax.set_title(name, fontsize=9)
+    ax.set_xlabel(xlabel, fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3)
+
+
+def _finish_panels(fig, axes, n_used, title, path):
+    for ax in list(axes.flat)[n_used:]:
         ax.set_visible(False)
     if title:
         fig.suptitle(title)
@@ -454,17 +462,8 @@ def plot_timeseries(t, panels: Mapping[str, Any], *, labels: Mapping[str, Sequen
             ax.axhline(h, color="k", ls="--", lw=0.8)
         if any(lab is not None for lab, _ in lines):
             ax.legend(fontsize=7)
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel(xlabel, fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(panels):]:
-        ax.set_visible(False)
-    if title:
-        fig.suptitle(title)
-    if path is not None:
-        save_figure(fig, path)
-    return fig
+        _style_axis(ax, name, xlabel)
+    return _finish_panels(fig, axes, len(panels), title, path)
 
 
 __all__ = [
