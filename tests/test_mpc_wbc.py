@@ -110,6 +110,30 @@ def _raibert_checks():
     assert fh_spin[0, 1] > nominal[0, 1] and fh_spin[3, 0] < nominal[3, 0]
 
 
+def test_ground_plane_and_cycle_schedule():
+    """The blind terrain model: the plane through the stance feet (swing feet ignored), the trunk
+    tilt along it, and the cycle that shortens with speed."""
+    with _x64():
+        xy = jnp.asarray(FEET_XY)
+        z = 0.05 + 0.364 * xy[:, 0] - 0.1 * xy[:, 1]  # 20 deg rising along x, falling to the left
+        feet = jnp.concatenate([xy, z[:, None]], 1)
+        stance = jnp.array([True, False, True, False, True, False])  # one tripod
+        feet = feet.at[1, 2].set(0.3)  # a swing foot in the air must not matter
+        coef = np.asarray(G.ground_plane(feet, stance))
+        np.testing.assert_allclose(coef, [0.05, 0.364, -0.1], atol=2e-3)
+        roll, pitch = np.asarray(G.plane_tilt(jnp.asarray(coef), 0.0))
+        assert pitch == pytest.approx(-np.arctan(0.364), abs=3e-3)  # nose up: negative ZYX pitch
+        assert roll == pytest.approx(np.arctan(-0.1), abs=3e-3)
+        # facing +y the same plane is a lateral slope for the trunk
+        roll_y, pitch_y = np.asarray(G.plane_tilt(jnp.asarray(coef), np.pi / 2))
+        assert roll_y == pytest.approx(np.arctan(-0.364), abs=3e-3) and pitch_y == pytest.approx(-np.arctan(-0.1), abs=3e-3)
+    assert float(GC.period_at(0.0)) == GC.period and float(GC.period_at(10.0)) == GC.min_period
+    assert GC.min_period < float(GC.period_at(0.5)) < GC.period
+
+
+FEET_XY = np.array([[0.35, -0.30], [0.05, -0.36], [-0.35, -0.30], [0.35, 0.30], [0.05, 0.36], [-0.35, 0.30]])
+
+
 # --- MPC --------------------------------------------------------------------------------------
 
 def _standing_data(m, spec, rng=None):

@@ -51,7 +51,7 @@ class GaitConfig:
 
     def period_at(self, speed):
         """Cycle duration [s] at a commanded speed (|v| + yaw rate x 0.3 m, m/s)."""
-        return jnp.clip(self.period - self.period_per_speed * speed, self.min_period, self.period)
+        return np.clip(self.period - self.period_per_speed * speed, self.min_period, self.period)
 
     def validate(self) -> "GaitConfig":
         if not 0 < self.min_period <= self.period:
@@ -171,3 +171,27 @@ def raibert_footholds(cfg: GaitConfig, base_xy, yaw, v_world, cmd, t_td, nominal
     step = step * jnp.minimum(1.0, cfg.max_step / jnp.maximum(n, 1e-9))
     xy = hip + step
     return jnp.concatenate([xy, jnp.full((6, 1), ground_z, xy.dtype)], axis=-1)
+
+
+def ground_plane(foot_pos, stance, reg: float = 1e-3):
+    """Plane z = a + b x + c y through the stance feet (least squares, slopes weakly pulled to 0 so
+    that collinear or too few feet give a level plane). Returns (a, b, c). A blind controller's only
+    terrain model: footholds land on it (slopes), the swing apex is measured from it."""
+    w = jnp.asarray(stance, foot_pos.dtype)
+    X = jnp.stack([jnp.ones_like(foot_pos[:, 0]), foot_pos[:, 0], foot_pos[:, 1]], -1)
+    A = (X * w[:, None]).T @ X + jnp.diag(jnp.array([1e-9, reg, reg], foot_pos.dtype))
+    return jnp.linalg.solve(A, (X * w[:, None]).T @ foot_pos[:, 2])
+
+
+def on_plane(coef, xy):
+    """Heights (...,) of the plane ``coef`` = (a, b, c) at points xy (..., 2)."""
+    return coef[0] + coef[1] * xy[..., 0] + coef[2] * xy[..., 1]
+
+
+def plane_tilt(coef, yaw):
+    """(roll, pitch) of a trunk lying along the plane at heading ``yaw`` (ZYX angles: nose up on a
+    rising slope is a negative pitch, left side up a positive roll)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    fwd = coef[1] * c + coef[2] * s  # dz/dx along the heading
+    lat = -coef[1] * s + coef[2] * c  # dz/dy to the left
+    return jnp.stack([jnp.arctan(lat), -jnp.arctan(fwd)])

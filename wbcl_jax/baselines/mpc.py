@@ -109,9 +109,10 @@ def rpy_from_rot(R):
     return jnp.stack([roll, pitch, yaw])
 
 
-def reference(cfg: MPCConfig, x0, cmd, z_des):
+def reference(cfg: MPCConfig, x0, cmd, z_des, plane=None, tilt=None):
     """(N, 13) reference x_1..x_N: from the current yaw and xy, at the commanded body-frame velocity
-    (vx, vy) and yaw rate, zero roll and pitch, CoM height ``z_des``."""
+    (vx, vy) and yaw rate; CoM ``z_des`` above the ground plane z = a + b x + c y (``plane`` =
+    (a, b, c), default level at 0); roll and pitch ``tilt`` (default 0: a level trunk)."""
     k = jnp.arange(1, cfg.horizon + 1, dtype=x0.dtype)
     t = k * cfg.dt
     yaw = x0[2] + cmd[2] * t
@@ -124,7 +125,11 @@ def reference(cfg: MPCConfig, x0, cmd, z_des):
     vx = jnp.cos(yaw) * cmd[0] - jnp.sin(yaw) * cmd[1]
     vy = jnp.sin(yaw) * cmd[0] + jnp.cos(yaw) * cmd[1]
     z = jnp.zeros_like(t)
-    return jnp.stack([z, z, yaw, px, py, jnp.full_like(t, z_des), z, z, jnp.full_like(t, cmd[2]),
+    pz = jnp.full_like(t, z_des)
+    if plane is not None:
+        pz = pz + plane[0] + plane[1] * px + plane[2] * py
+    roll, pitch = (z, z) if tilt is None else (jnp.full_like(t, tilt[0]), jnp.full_like(t, tilt[1]))
+    return jnp.stack([roll, pitch, yaw, px, py, pz, z, z, jnp.full_like(t, cmd[2]),
                       vx, vy, z, jnp.full_like(t, GRAVITY)], axis=-1)
 
 
@@ -286,10 +291,10 @@ def kkt_residuals(H, g, Gb, hb, qp: QPResult):
     return stat, prim, dual, comp
 
 
-def solve_mpc(cfg: MPCConfig, srb: SRBParams, x0, cmd, z_des, feet, stance) -> MPCResult:
+def solve_mpc(cfg: MPCConfig, srb: SRBParams, x0, cmd, z_des, feet, stance, plane=None, tilt=None) -> MPCResult:
     """One MPC solve. x0 (13,) current state, cmd (3,) = (vx, vy, yaw rate) in the yaw frame,
     ``feet`` (N, 6, 3) world foot positions along the horizon, ``stance`` (N, 6) bool."""
-    ref = reference(cfg, x0, cmd, z_des)
+    ref = reference(cfg, x0, cmd, z_des, plane, tilt)
     H, g, Gb, hb, mask, Phi, Gam = build_qp(cfg, srb, x0, ref, feet, stance)
     qp = solve_box_qp(H, g, Gb, hb, cfg.ipm_iters, cfg.ipm_tol)
     U = qp.x * cfg.force_scale

@@ -72,6 +72,10 @@ class MPCWBCConfig:
     kp_swing: float = 900.0  # swing-foot PD [1/s^2]
     kd_swing: float = 60.0  # [1/s]
     early_touchdown: float = 0.7  # a swing foot sensing contact after this swing progress stands
+    # Blind terrain model: a plane through the stance feet. Footholds land on it and the trunk
+    # height is measured from it; the trunk also tilts along it by this fraction (0: level).
+    follow_terrain: bool = True
+    tilt_with_terrain: float = 1.0
     force_scale: float = 50.0  # N, the follower's scaling of F in the reduced problem
 
     def validate(self) -> "MPCWBCConfig":
@@ -143,9 +147,12 @@ def limits_for(cfg: MPCWBCConfig, spec) -> T.Limits:
 
 # --- pure pieces (jitted once per config) -----------------------------------------------------
 
-def footholds(cfg: MPCWBCConfig, nominal_xy, t_gait, k, base_pos, yaw, vel, cmd):
+def footholds(cfg: MPCWBCConfig, nominal_xy, t_gait, k, base_pos, yaw, vel, cmd, feet, stance):
+    """Raibert footholds, each lowered or raised onto the plane through the stance feet."""
     t_td = k * G.next_touchdown(cfg.gait, t_gait)  # real seconds
-    return G.raibert_footholds(cfg.gait, base_pos[:2], yaw, vel, cmd, t_td, nominal_xy, k=k)
+    fh = G.raibert_footholds(cfg.gait, base_pos[:2], yaw, vel, cmd, t_td, nominal_xy, k=k)
+    z = G.on_plane(_terrain(cfg, feet, stance, 0.0)[0], fh[:, :2])
+    return fh.at[:, 2].set(z)
 
 
 def mpc_step(cfg: MPCWBCConfig, srb: M.SRBParams, com_offset, nominal_xy, terms: DynamicsTerms, base_pos,
@@ -157,10 +164,21 @@ def mpc_step(cfg: MPCWBCConfig, srb: M.SRBParams, com_offset, nominal_xy, terms:
     com = base_pos + R @ com_offset
     v_com = terms.qvel[:3] + jnp.cross(omega_w, R @ com_offset)
     x0 = jnp.concatenate([rpy, com, omega_w, v_com, jnp.array([GRAVITY], R.dtype)])
-    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], terms.qvel[:3], cmd)
+    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], terms.qvel[:3], cmd, terms.foot_pos,
+                   G.stance(cfg.gait, t_gait, walking))
     stance, feet = M.horizon_feet(cfg.gait, cfg.mpc, t_gait, walking, terms.foot_pos, fh, k)
+    plane, tilt = _terrain(cfg, terms.foot_pos, G.stance(cfg.gait, t_gait, walking), rpy[2])
     z_des = cfg.body_height + (R @ com_offset)[2]
-    return M.solve_mpc(cfg.mpc, srb, x0, cmd, z_des, feet, stance)
+    return M.solve_mpc(cfg.mpc, srb, x0, cmd, z_des, feet, stance, plane, tilt)
+
+
+def _terrain(cfg: MPCWBCConfig, feet, stance, yaw):
+    """Ground plane through the stance feet and the trunk tilt along it (level when off)."""
+    plane = G.ground_plane(feet, stance)
+    if not cfg.follow_terrain:
+        plane = plane.at[1:].set(0.0)
+    tilt = G.plane_tilt(plane, yaw) * cfg.tilt_with_terrain
+    return plane, tilt
 
 
 def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nominal_xy, terms: DynamicsTerms,
@@ -188,14 +206,16 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
     alpha_ff = jnp.linalg.solve(Iw, tq)
     # PD on the reference (height, roll/pitch, commanded velocity and yaw rate)
     v_cmd = Rz[:, :2] @ cmd[:2]
+    plane, tilt = _terrain(cfg, terms.foot_pos, sched, rpy[2])
+    h_ref = cfg.body_height + G.on_plane(plane, base_pos[:2])
     a_lin = a_ff + jnp.array([cfg.kd_vel * (v_cmd[0] - v[0]), cfg.kd_vel * (v_cmd[1] - v[1]),
-                              cfg.kp_height * (cfg.body_height - base_pos[2]) - cfg.kd_height * v[2]], dt)
-    alpha_w = alpha_ff + jnp.array([-cfg.kp_tilt * rpy[0] - cfg.kd_tilt * omega_w[0],
-                                    -cfg.kp_tilt * rpy[1] - cfg.kd_tilt * omega_w[1],
+                              cfg.kp_height * (h_ref - base_pos[2]) - cfg.kd_height * v[2]], dt)
+    alpha_w = alpha_ff + jnp.array([cfg.kp_tilt * (tilt[0] - rpy[0]) - cfg.kd_tilt * omega_w[0],
+                                    cfg.kp_tilt * (tilt[1] - rpy[1]) - cfg.kd_tilt * omega_w[1],
                                     cfg.kd_yaw * (cmd[2] - omega_w[2])], dt)
     a_base = jnp.concatenate([a_lin, R.T @ alpha_w])
     # swing feet: trajectory from the lift-off point to the Raibert foothold
-    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], v, cmd)
+    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], v, cmd, terms.foot_pos, sched)
     side = jnp.sign(nominal_xy[:, 1])  # +1 left legs, -1 right legs (trunk frame)
     lateral = jnp.einsum("ij,fj->fi", Rz, jnp.stack([jnp.zeros(6, dt), side * gc.swing_out, jnp.zeros(6, dt)], -1))
     p_ref, v_ref, a_ref = G.swing_trajectory(lift_pos, fh, s_sw, k * gc.swing_time, gc.step_height, lateral)
@@ -256,8 +276,16 @@ class MPCWBCController:
 
     name = "mpc_wbc"
 
-    def __init__(self, model: mujoco.MjModel | None = None, config: MPCWBCConfig = MPCWBCConfig()):
-        self.config = config.validate()
+    def __init__(self, model: mujoco.MjModel | None = None, config: MPCWBCConfig = MPCWBCConfig(), *,
+                 name: str | None = None, **overrides):
+        """``model``: the controller's own robot model (default: the flat scene's; only the robot's
+        bodies matter). ``overrides``: MPCWBCConfig fields replacing those of ``config``
+        (e.g. ``friction=0.4``, ``wbc_every=5``)."""
+        if overrides:
+            config = dataclasses.replace(config, **overrides)
+        if name is not None:
+            self.name = name
+        self.config = config = config.validate()
         self.model = load_model("flat") if model is None else model
         self.spec = robot_spec(self.model)
         self.data = mujoco.MjData(self.model)
