@@ -126,7 +126,8 @@ def test_ground_plane_and_cycle_schedule():
         assert roll == pytest.approx(np.arctan(-0.1), abs=3e-3)
         # facing +y the same plane is a lateral slope for the trunk
         roll_y, pitch_y = np.asarray(G.plane_tilt(jnp.asarray(coef), np.pi / 2))
-        assert roll_y == pytest.approx(np.arctan(-0.364), abs=3e-3) and pitch_y == pytest.approx(-np.arctan(-0.1), abs=3e-3)
+        assert roll_y == pytest.approx(np.arctan(-0.364), abs=3e-3)
+        assert pitch_y == pytest.approx(-np.arctan(-0.1), abs=3e-3)
     assert float(GC.period_at(0.0)) == GC.period and float(GC.period_at(10.0)) == GC.min_period
     assert GC.min_period < float(GC.period_at(0.5)) < GC.period
 

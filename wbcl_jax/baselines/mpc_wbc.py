@@ -48,8 +48,9 @@ class MPCWBCConfig:
     gait: G.GaitConfig = G.GaitConfig()
     mpc: M.MPCConfig = M.MPCConfig()
     odometry: O.OdometryConfig = O.OdometryConfig()
-    # The follower's constraint settings (T2 horizon, torque cap, joint ranges) at 500 Hz;
-    # the friction is the predefined one below (no estimator in this baseline).
+    # The follower's constraint settings used here: T2 (horizon, velocity limit, joint ranges) and
+    # T3 (torque cap). T6 is hard ground with the predefined friction below (no estimator in this
+    # baseline) and the MPC's normal-force cap; the follower's soil preset is not used.
     follower: FollowerConfig = FollowerConfig(control_dt=0.002)
     friction: float = 0.6  # predefined mu, used by the MPC's pyramid and by T6
     control_dt: float = 0.002  # s, the tick the deploy loop calls us at
@@ -89,13 +90,6 @@ class MPCWBCConfig:
         if self.mpc_every % self.wbc_every:
             raise ValueError("mpc_every must be a multiple of wbc_every (the MPC runs on WBC ticks)")
         return self
-
-
-class Plan(NamedTuple):
-    """What one MPC solve hands to the whole-body controller until the next one."""
-
-    forces: jax.Array  # (N, 6, 3)
-    t0: jax.Array  # () gait time of the solve
 
 
 class TickOut(NamedTuple):
@@ -339,7 +333,8 @@ class MPCWBCController:
         self.prev_sched = np.ones(6, bool)
         self.lift_pos = None
         self.hold = None  # (tau, q, qd, qdd, t) of the last WBC solve, for the ticks in between
-        self.info = {"mpc_solves": 0, "mpc_iterations": [], "mpc_converged": [], "hqp_status": [], "hqp_iterations": [], "tau_qp_max": [],
+        self.info = {"mpc_solves": 0, "mpc_iterations": [], "mpc_converged": [], "hqp_status": [],
+                     "hqp_iterations": [], "tau_qp_max": [],
                      "wbc_solves": 0}
 
     def __call__(self, sensors, command) -> np.ndarray:
