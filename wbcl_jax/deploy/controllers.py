@@ -342,7 +342,7 @@ class PolicyController:
             tau, info = self._follow(sensors, self._target, contact, friction)
         else:
             target = np.clip(self._target, self._target_lo, self._target_hi)
-            tau = np.clip(self.pd_kp * (target - sensors.q) - self.pd_kd * sensors.qd, -self._tau_max, self._tau_max)
+            tau = pd_torques(self.pd_kp, self.pd_kd, target, sensors, self._tau_max)
             info = {"mu": friction, "status": 0, "iterations": 0, "fallback": False}
         t2 = time.perf_counter()
         c2 = time.process_time()
@@ -368,6 +368,12 @@ class PolicyController:
         return out
 
 
+def pd_torques(kp, kd, target, sensors: Sensors, tau_max) -> np.ndarray:
+    """The PD follower's law (follower/pd.py) in numpy: a jitted call per 2 ms tick would cost more
+    than the arithmetic."""
+    return np.clip(kp * (target - sensors.q) - kd * sensors.qd, -tau_max, tau_max)
+
+
 @dataclasses.dataclass
 class StandController:
     """Holds the default pose with the PD follower's law and gains (no policy): a plant/loop baseline."""
@@ -386,7 +392,7 @@ class StandController:
         pass
 
     def __call__(self, sensors: Sensors, command) -> np.ndarray:
-        return np.clip(self.kp * (self.q0 - sensors.q) - self.kd * sensors.qd, -self.tau_max, self.tau_max)
+        return pd_torques(self.kp, self.kd, self.q0, sensors, self.tau_max)
 
 
 __all__ = ["PolicyController", "StandController", "CheckpointPolicy", "ConstantPolicy", "policy_source",
