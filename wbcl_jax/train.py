@@ -28,6 +28,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--follower", choices=("pd", "wbc"), default=None, help="follower in the env step")
     p.add_argument("--seed", type=int, default=None, help="random seed (overrides seed)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in OUT/checkpoints")
+    p.add_argument("--init-from", default=None, metavar="CKPT",
+                   help="start from this checkpoint's parameters, optimisers, normaliser, curricula and "
+                        "iteration with fresh envs (full or learner-only checkpoint; --resume wins if OUT has one)")
+    p.add_argument("--learner-out", default=None, metavar="DIR",
+                   help="also write the final learner-only checkpoint (no per-env state, a few MB) to DIR")
     p.add_argument("--chunk-minutes", type=float, default=None,
                    help="stop cleanly with a checkpoint after this many minutes of wall time")
     p.add_argument("--checkpoint-every", type=int, default=None, help="iterations between checkpoints")
@@ -91,7 +96,8 @@ def main(argv=None) -> int:
 
     out = args.out or f"runs/{cfg.name}"
     status = run(cfg, out, resume=args.resume, chunk_minutes=args.chunk_minutes, progress=not args.no_progress,
-                 devices=args.devices, tensorboard=not args.no_tensorboard)
+                 devices=args.devices, tensorboard=not args.no_tensorboard, init_from=args.init_from,
+                 learner_out=args.learner_out)
     state = "finished" if status["finished"] else "stopped (chunk); rerun with --resume"
     print(f"{state}: iteration {status['iteration']}/{status['total_iterations']}, "
           f"{status['env_steps']} env steps, {status['env_steps_per_s']:.0f} env steps/s, "

@@ -167,14 +167,18 @@ def restore_leaves(path) -> tuple[dict[str, np.ndarray], dict]:
     return leaves, meta
 
 
-def restore(path, template: Any) -> tuple[Any, dict]:
-    """Restores a checkpoint into the structure of ``template`` (same paths, shapes, dtypes)."""
+def restore(path, template: Any, *, allow_extra: bool = False) -> tuple[Any, dict]:
+    """Restores a checkpoint into the structure of ``template`` (same paths, shapes, dtypes).
+
+    ``allow_extra`` ignores arrays the template lacks (restoring the learner part of a full
+    training-state checkpoint); every array the template has must still be there and match.
+    """
     path = pathlib.Path(path).resolve()
     leaves, meta = restore_leaves(path)
     paths, tleaves, treedef = _paths_and_leaves(template)
     problems = []
     missing = [p for p in paths if p not in leaves]
-    extra = [p for p in leaves if p not in set(paths)]
+    extra = [] if allow_extra else [p for p in leaves if p not in set(paths)]
     if missing:
         problems.append(f"{len(missing)} expected arrays missing (e.g. {missing[:3]})")
     if extra:

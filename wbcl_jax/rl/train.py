@@ -332,6 +332,22 @@ class Trainer:
             self._compiled = self.step.lower(state).compile()
         return self._compiled
 
+    def learner_state(self, state: TrainState) -> TrainState:
+        """``state`` without the per-env parts (env state, running episode statistics).
+
+        What a checkpoint must carry to continue learning on another machine or with another
+        env count, and what a shipped policy needs: a few MB instead of ~17 kB per env.
+        """
+        return state.replace(env_state=None, ep_return=None, ep_length=None)
+
+    def from_learner(self, learner: TrainState, seed: int | None = None) -> TrainState:
+        """A full state: ``learner``'s parameters, optimisers, normaliser, curricula, RNG and
+        iteration with freshly reset envs (set to the learner's curriculum values)."""
+        fresh = self.init(seed=seed, shard=False)
+        env_state = self.env.set_curriculum(fresh.env_state, **learner.curriculum)
+        state = learner.replace(env_state=env_state, ep_return=fresh.ep_return, ep_length=fresh.ep_length)
+        return self.shard(_tree_asarray(state))
+
     def abstract_state(self):
         """Shapes and dtypes of ``init()``'s state without running (or compiling) it: restore templates."""
         return jax.eval_shape(lambda: self.init(shard=False))
@@ -356,12 +372,17 @@ def get_trainer(cfg: TrainConfig, devices: int | None = None) -> Trainer:
 
 
 def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float | None = None,
-        progress: bool = True, devices: int | None = None, tensorboard: bool = True) -> dict:
+        progress: bool = True, devices: int | None = None, tensorboard: bool = True,
+        init_from=None, learner_out=None) -> dict:
     """Trains ``cfg`` into ``out_dir`` (checkpoints/, tb/, metrics.jsonl, status.json, config.json).
 
     With ``resume`` the latest checkpoint in ``out_dir/checkpoints`` is continued exactly. With
     ``chunk_minutes`` the run stops cleanly (checkpoint written) once that much wall time has
     passed, so a long run spans several time-limited commands: rerun with ``resume``.
+    ``init_from`` (a checkpoint, full or learner-only; used when there is nothing to resume)
+    continues learning from its parameters, optimisers, normaliser, curricula and iteration with
+    fresh envs: the way to carry a run between machines when the per-env state is too big to move.
+    ``learner_out`` also writes the final state's learner part there (``Trainer.learner_state``).
     Returns the final status dict.
     """
     from wbcl_jax.rl import checkpoint
@@ -382,6 +403,15 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
         state, meta = checkpoint.restore(last, template)
         state = trainer.shard(state)
         resumed_from = str(last)
+    elif init_from is not None:
+        from wbcl_jax.rl.policy import resolve
+
+        src = resolve(init_from)
+        learner_t = trainer.learner_state(trainer.abstract_state())
+        learner, meta = checkpoint.restore(src, learner_t, allow_extra=True)
+        state = trainer.from_learner(learner)
+        resumed_from = f"{src} (learner; fresh envs)"
+        last = src
     else:
         if resume:
             print(f"--resume: no checkpoint in {ckpt_dir}; starting fresh", file=sys.stderr)
@@ -430,10 +460,17 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
                 break
     finally:
         logger.close()
-    path = save(it) if (it != saved_at or last is None) else checkpoint.latest(ckpt_dir)
+    path = save(it) if (it != saved_at or last is None or checkpoint.latest(ckpt_dir) is None) \
+        else checkpoint.latest(ckpt_dir)
+    learner_path = None
+    if learner_out is not None:
+        learner_path = checkpoint.save(learner_out, trainer.learner_state(state), it, keep=1,
+                                       meta={**meta_base, "env_steps": it * cfg.steps_per_iteration,
+                                             "kind": "learner"})
     status = {"iteration": it, "total_iterations": total, "env_steps": it * cfg.steps_per_iteration,
               "finished": it >= total, "chunk_stopped": chunk_stopped, "checkpoint": str(path),
-              "resumed_from": resumed_from, "compile_s": compile_s, "train_s": train_s,
+              "resumed_from": resumed_from, "learner_checkpoint": str(learner_path) if learner_path else None,
+              "compile_s": compile_s, "train_s": train_s,
               "env_steps_per_s": (it - (int(meta.get("step", 0)) if last is not None else 0))
               * cfg.steps_per_iteration / max(train_s, 1e-9)}
     (out / "status.json").write_text(json.dumps(status, indent=1))
