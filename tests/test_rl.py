@@ -226,6 +226,35 @@ def test_policy_from_checkpoint(tiny_cfg, after_one, tmp_path):
     assert at.shape == (18,)
 
 
+def test_learner_checkpoint_and_init_from(trainer, tiny_cfg, after_one, step, tmp_path):
+    """A learner-only checkpoint holds no per-env arrays, loads as a Policy, and continues learning
+    (parameters, optimisers, normaliser, curricula, iteration) with fresh envs; a full checkpoint
+    serves as a learner source too."""
+    from wbcl_jax.rl.policy import Policy
+
+    state1, _ = after_one
+    lpath = checkpoint.save(tmp_path / "learner", trainer.learner_state(state1), 1,
+                            meta={"config": tiny_cfg.to_dict()})
+    leaf_paths = [m["path"] for m in checkpoint.read_meta(lpath)["leaves"]]
+    assert not any(p.startswith((".env_state", ".ep_")) for p in leaf_paths)
+    assert any(p.startswith(".params") for p in leaf_paths)
+    Policy.from_checkpoint(lpath)  # what eval and deployment load
+    template = trainer.learner_state(trainer.abstract_state())
+    fpath = checkpoint.save(tmp_path / "full", state1, 1)
+    for src in (lpath, fpath):
+        learner, _ = checkpoint.restore(src, template, allow_extra=True)
+        cont = trainer.from_learner(learner)
+        assert int(cont.iteration) == 1
+        assert _leaves_equal(cont.params, state1.params) and _leaves_equal(cont.opt_state, state1.opt_state)
+        assert _leaves_equal(cont.normalizer, state1.normalizer)
+        assert np.all(np.asarray(cont.ep_length) == 0)  # envs start fresh
+        np.testing.assert_allclose(cont.env_state.info["penalty_scale"], state1.curriculum["penalty_scale"])
+        s2, m = step(cont)  # same structure: the compiled step accepts it
+        assert int(s2.iteration) == 2 and all(np.isfinite(float(v)) for k, v in m.items() if k.startswith("loss/"))
+    with pytest.raises(checkpoint.CheckpointError, match="incompatible"):
+        checkpoint.restore(lpath, trainer.abstract_state())  # env arrays missing: not a resume source
+
+
 # ---------------------------------------------------------------------------- config
 def test_config_unknown_key_is_an_error(tmp_path):
     bad = dict(TINY, ppo={"learning_rat": 1e-3})
