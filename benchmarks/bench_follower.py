@@ -58,9 +58,12 @@ def standing_data(m, spec, n, seed=0):
     return jax.vmap(lambda q: dx.replace(qpos=q))(qpos)
 
 
+TARGET_SPREAD = [0.3]  # [rad] targets = default pose + U(-s, s); set by --target-spread
+
+
 def make_inputs(spec, wbc, n, seed=1):
     rng = np.random.default_rng(seed)
-    tgt = spec.default_pose + 0.3 * rng.uniform(-1, 1, (n, 18))
+    tgt = spec.default_pose + TARGET_SPREAD[0] * rng.uniform(-1, 1, (n, 18))
     return FollowerInput(target=jnp.asarray(tgt, jnp.float32), kp=jnp.full((n, 18), wbc.kp, jnp.float32),
                          kd=jnp.full((n, 18), wbc.kd, jnp.float32), contact=jnp.ones((n, 6), jnp.float32),
                          friction=jnp.full((n,), 0.8, jnp.float32))
@@ -105,6 +108,7 @@ def bench_batched(m, spec, wbc, n, reps):
                 follower_over_physics=tf / tp, compile_s=dict(follower=c_f, physics=c_p, control=c_c),
                 fallbacks=int(np.asarray(st.info.fallbacks).sum()),
                 mean_iterations=float(np.asarray(st.info.iterations).mean()),
+                fast_accepted=float(np.mean(np.asarray(st.info.iterations) == 0)),
                 status_counts=np.bincount(np.asarray(st.info.status), minlength=3).tolist())
 
 
@@ -159,6 +163,9 @@ def main():
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--stack", choices=["training", "deployment"], default="training")
     ap.add_argument("--no-eliminate", action="store_true", help="solve the 60-variable problem with T1 inside")
+    ap.add_argument("--target-spread", type=float, default=0.3,
+                    help="targets = default pose + U(-s, s) rad (0.3: limits bind often; 0.02: near the pose)")
+    ap.add_argument("--fast-path", choices=("on", "off"), default="on", help="the HQP's checked equality cascade")
     ap.add_argument("--quick", action="store_true", help="2 envs, few reps (CPU smoke run)")
     ap.add_argument("--no-single", action="store_true")
     ap.add_argument("--out", default=None)
@@ -168,23 +175,26 @@ def main():
     m = load_model("flat")
     spec = robot_spec(m)
     base = TRAINING_CONFIG if a.stack == "training" else dataclasses.replace(DEPLOYMENT_CONFIG, control_dt=0.02)
-    cfg = dataclasses.replace(base, eliminate_dynamics=not a.no_eliminate)
+    cfg = dataclasses.replace(base, eliminate_dynamics=not a.no_eliminate, fast_path=a.fast_path == "on")
+    TARGET_SPREAD[0] = a.target_spread
     wbc = WholeBodyFollower(spec, cfg)
     dev = jax.devices()[0]
     res = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
                machine=platform.processor() or platform.machine(), stack=a.stack,
-               eliminate=not a.no_eliminate, qp_levels=[list(l) for l in wbc.qp_levels])
+               eliminate=not a.no_eliminate, fast_path=a.fast_path, target_spread=a.target_spread, qp_levels=[list(l) for l in wbc.qp_levels])
     res["batched"] = bench_batched(m, spec, wbc, a.envs, a.reps)
     if not a.no_single:
         res["single"] = bench_single(m, spec, wbc, max(a.reps, 50))
     b = res["batched"]
-    print(f"\n| {res['device']} | stack {a.stack} | eliminate {res['eliminate']} | envs {b['envs']} |")
+    print(f"\n| {res['device']} | stack {a.stack} | eliminate {res['eliminate']} | fast path {a.fast_path} "
+          f"| target spread {a.target_spread} rad | envs {b['envs']} |")
     print("| --- | --- |")
     print(f"| follower (assembly + HQP) per control step | {b['follower_ms']:.3f} ms |")
     print(f"| physics, 4 substeps | {b['physics4_ms']:.3f} ms |")
     print(f"| control step (both, one jit) | {b['control_step_ms']:.3f} ms |")
     print(f"| follower / physics | {b['follower_over_physics']:.2f} |")
     print(f"| mean active-set iterations, status counts | {b['mean_iterations']:.1f}, {b['status_counts']} |")
+    print(f"| solves answered by the fast path | {100 * b['fast_accepted']:.0f} % |")
     if "single" in res:
         s = res["single"]
         print(f"| single robot: C-engine terms | {s['c_terms_ms']:.3f} ms |")

@@ -100,14 +100,16 @@ def make_set(seed, n, cfg):
 
 # ----------------------------------------------------------------------------- batched solve
 
-def _one(A, b, D, f, em, im, warm=None):
+def _one(A, b, D, f, em, im, warm=None, fast=False):
     tasks = [Task(A[k], b[k], D[k], f[k], em[k], im[k]) for k in range(A.shape[0])]
-    return solve(tasks, warm_start=warm)
+    return solve(tasks, warm_start=warm, fast_path=fast)
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(warm: bool, dtype: str):
+def _batched(warm: bool, dtype: str, fast: bool = False):
     del dtype  # part of the cache key: one compiled function per precision
+    if fast:
+        return jax.jit(jax.vmap(functools.partial(_one, fast=True)))
     if warm:
         def warm_one(A, b, D, f, em, im, wa, wv):
             ws = HQPWarmStart(tuple(wa[k] for k in range(wa.shape[0])), tuple(wv[k] for k in range(wv.shape[0])))
@@ -116,7 +118,7 @@ def _batched(warm: bool, dtype: str):
     return jax.jit(jax.vmap(_one))
 
 
-def solve_batch(padded, dtype, warm=None):
+def solve_batch(padded, dtype, warm=None, fast=False):
     """padded: list of pad() tuples. warm: None or (wa, wv) arrays (n, NL, NI). Returns numpy pytree.
     Chunks are small for the big shape: under vmap a while_loop runs as long as its slowest member."""
     npdt = np.float64 if dtype == "f64" else np.float32
@@ -131,7 +133,7 @@ def solve_batch(padded, dtype, warm=None):
             args = [np.stack([padded[i][j] for i in idx]) for j in range(6)]
             args = [a.astype(npdt) if a.dtype != bool else a for a in args]
             if warm is None:
-                r = _batched(False, dtype)(*args)
+                r = _batched(False, dtype, fast)(*args)
             else:
                 wa = np.stack([warm[0][i] for i in idx]); wv = np.stack([warm[1][i] for i in idx])
                 r = _batched(True, dtype)(*args, wa, wv)
@@ -279,6 +281,38 @@ def test_vmap_equals_python_loop(padded, results_f64):
             for k in range(SMALL[0]):
                 np.testing.assert_allclose(r.w[k], results_f64["small"].w[k][i], rtol=1e-9, atol=1e-9)
                 np.testing.assert_allclose(r.v[k], results_f64["small"].v[k][i], rtol=1e-9, atol=1e-9)
+
+
+def _tight(p, x, rel=1e-6):
+    A, b, D, f, em, im = p
+    return bool(np.any(im & (np.einsum("lmn,n->lm", D, x) - f > -rel * (1 + np.abs(f)))))
+
+
+@pytest.mark.parametrize("dtype", ["f64", "f32"])
+def test_fast_path_exact_where_it_answers(padded, results_f64, results_f32, dtype):
+    """The checked equality cascade answers exactly the problems whose solution has no tight or
+    violated inequality row, and agrees with the active-set solver everywhere (batched rule and
+    unbatched cond alike)."""
+    n = 150 if dtype == "f64" else 100
+    probs = padded["small"][:n]
+    ref = (results_f64 if dtype == "f64" else results_f32)["small"]
+    r = solve_batch(probs, dtype, fast=True)
+    answered = (r.iterations.sum(axis=1) == 0) & (r.final_iterations == 0)
+    assert answered.sum() >= 15, answered.sum()
+    tol = 1e-8 if dtype == "f64" else 2e-3
+    scale = 1 + np.abs(ref.x[:n]).max(axis=1)
+    np.testing.assert_array_less(np.abs(r.x - ref.x[:n]).max(axis=1) / scale, tol)
+    tight = np.array([_tight(p, ref.x[i]) for i, p in enumerate(probs)])
+    assert not np.any(answered & tight), "fast path answered a problem with a binding inequality"
+    missed = ~answered & ~tight
+    assert missed.sum() <= max(1, n // 100), f"fast path refused {missed.sum()} problems with no binding row"
+    if dtype == "f64":
+        one = jax.jit(functools.partial(_one, fast=True))
+        with x64():
+            for i in [int(j) for j in np.flatnonzero(answered)[:2]] + [int(np.flatnonzero(~answered)[0])]:
+                ri = one(*[jnp.asarray(a) for a in probs[i]])
+                np.testing.assert_allclose(np.asarray(ri.x), r.x[i], rtol=1e-9, atol=1e-9)
+                assert (int(np.sum(ri.iterations)) == 0) == bool(answered[i])
 
 
 def test_warm_start_equals_cold_start(padded, results_f64):

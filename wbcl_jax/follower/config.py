@@ -76,6 +76,9 @@ class FollowerConfig:
     # unconstrained step plus every row it violates needs fewer iterations (mean 13.7 vs 18.5,
     # batch max 63 vs 75 in the run above).
     warm_start: bool = False
+    # First try the HQP's checked closed-form equality cascade (exact whenever no limit binds;
+    # hqp/fast.py); the active-set solve runs only when the check fails (per batch under vmap).
+    fast_path: bool = True
     fallback_kp: float = 80.0  # PD torque gains used if the QP fails [N m/rad]
     fallback_kd: float = 2.0  # [N m s/rad]
 

@@ -4,12 +4,14 @@ level that fixes whatever freedom is left."""
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
 
 from .active_set import STATUS_OK, LevelParams, solve_level
+from .fast import equality_cascade
 from .linalg import append_rows
 from .task import Task
 
@@ -113,7 +115,7 @@ def _warm_masks(warm_start, tasks, mi):
 
 def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = None,
           tol: Optional[float] = None, reg: Optional[float] = None, rank_tol: Optional[float] = None,
-          min_norm: bool = True) -> HQPResult:
+          min_norm: bool = True, fast_path: bool = False) -> HQPResult:
     """Solve the hierarchy ``tasks`` (highest priority first). Pure; shapes fixed at trace time;
     works under ``jit``/``vmap``; the dtype follows the inputs.
 
@@ -121,7 +123,9 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     tolerance (relative, in units of the slack norm); ``reg``: proximal weight relative to each
     level's scale; ``rank_tol``: relative threshold for dependent equality rows; ``min_norm``:
     finish with the minimum-norm x over the optimal set (otherwise x is the last level's iterate,
-    which depends on the path).
+    which depends on the path); ``fast_path``: first try the closed-form equality cascade, exact
+    when no inequality binds and checked (``fast.py``); the full solver runs only when the check
+    fails (per problem unbatched, per batch under ``vmap``). Needs ``min_norm``.
     """
     tasks = list(tasks)
     if not tasks:
@@ -146,12 +150,79 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
         Ds.append(_pad_rows(D, mi)); fs.append(_pad_rows(jnp.asarray(t.f, dtype) * im, mi))
         ims.append(_pad_rows(im, mi))
     A, b, em, D, f, im = map(jnp.stack, (As, bs, ems, Ds, fs, ims))
+    warm = _warm_masks(warm_start, tasks, mi)
+    if warm is None:
+        wa = wv = jnp.zeros((L, mi), bool)
+        wr = jnp.zeros((L + 1, L * mi), bool)
+    else:
+        wa, wv, wr = warm
+    core = functools.partial(_solve_padded, params=params, rank_tol=rank_tol, min_norm=min_norm,
+                             has_warm=warm is not None)
+    args = (A, b, em, D, f, im, wa, wv, wr)
+    if fast_path and min_norm:
+        x, iters, final_it, status, lstat, rank, working = _fast_or_full(core, rank_tol)(*args)
+    else:
+        x, iters, final_it, status, lstat, rank, working = core(*args)
+
+    active_all = working[L].reshape(L, mi)
+    w, v, act = [], [], []
+    for k, t in enumerate(tasks):
+        w.append((A[k] @ x - b[k])[: t.neq] * em[k][: t.neq])
+        v.append((jnp.maximum(D[k] @ x - f[k], 0.0) * im[k])[: t.nin])
+        act.append(active_all[k][: t.nin])
+    return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank, working)
+
+
+def _fast_or_full(core, rank_tol):
+    """``core``'s signature and outputs, trying the checked equality cascade (``fast.py``) first.
+
+    Unbatched, ``lax.cond`` runs only the branch taken: the full active-set solve costs nothing
+    when the fast answer passes its checks. Under ``vmap`` a batched predicate would turn the
+    cond into a select that runs both branches for everyone; the custom batching rule instead
+    decides once per batch: every problem fast -> done; otherwise the full solver runs on the
+    batch and each problem keeps the fast answer where its own check passed (the same answer a
+    per-problem loop gives)."""
+
+    def fast(A, b, em, D, f, im, wa, wv, wr):
+        x, ok, rank = equality_cascade(A, b, D, f, im, rank_tol)
+        shapes = jax.eval_shape(core, A, b, em, D, f, im, wa, wv, wr)
+        zeros = [jnp.zeros(s.shape, s.dtype) for s in shapes]
+        zeros[0] = x.astype(shapes[0].dtype)
+        zeros[5] = rank.astype(shapes[5].dtype)
+        return tuple(zeros), ok
+
+    @jax.custom_batching.custom_vmap
+    def fast_or_full(A, b, em, D, f, im, wa, wv, wr):
+        args = (A, b, em, D, f, im, wa, wv, wr)
+        res, ok = fast(*args)
+        return jax.lax.cond(ok, lambda: res, lambda: core(*args))
+
+    @fast_or_full.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, bt in zip(args, in_batched)]
+        res, ok = jax.vmap(fast)(*args)
+
+        def with_full():
+            full = jax.vmap(core)(*args)
+            pick = lambda r, c: jnp.where(ok.reshape((-1,) + (1,) * (r.ndim - 1)), r, c)  # noqa: E731
+            return tuple(pick(r, c) for r, c in zip(res, full))
+
+        out = jax.lax.cond(jnp.all(ok), lambda: res, with_full)
+        return out, tuple(True for _ in out)
+
+    return fast_or_full
+
+
+def _solve_padded(A, b, em, D, f, im, wa, wv, wr, *, params, rank_tol, min_norm, has_warm):
+    """The active-set cascade on the padded stack; returns
+    ``(x, iterations, final_iterations, status, level_status, rank, working)``."""
+    L, mi, nx = D.shape
+    dtype = A.dtype
     dn = jnp.linalg.norm(D, axis=-1)                       # (L, mi)
     hard_ok = im & (dn > 0)                                # a zero row 0 <= f + v is always met once frozen
     G = (D / jnp.where(dn > 0, dn, 1.0)[..., None]).reshape(L * mi, nx)
-    warm = _warm_masks(warm_start, tasks, mi)
+    warm = (wa, wv, wr) if has_warm else None
     ns = nx                                                # at most nx independent active rows
-
     def level(carry, xs):
         x, Q, rank, h, hmask, slots, = carry
         k, Ak, bk, emk, Dk, fk, imk, hok, dnk, wrk, wvk = xs
@@ -206,14 +277,8 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
                                                    zD, jnp.zeros(1, dtype), p_final, lw)
 
     working = jnp.concatenate([working, _slot_mask(slots, L * mi)[None]])
-    active_all = _slot_mask(slots, L * mi).reshape(L, mi)
-    w, v, act = [], [], []
-    for k, t in enumerate(tasks):
-        w.append((A[k] @ x - b[k])[: t.neq] * em[k][: t.neq])
-        v.append((jnp.maximum(D[k] @ x - f[k], 0.0) * im[k])[: t.nin])
-        act.append(active_all[k][: t.nin])
     status = jnp.maximum(jnp.max(lstat), final_st).astype(jnp.int32)
-    return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank, working)
+    return x, iters, final_it, status, lstat, rank, working
 
 
 def _slot_mask(slots, m):
