@@ -266,6 +266,16 @@ def test_config_unknown_key_is_an_error(tmp_path):
         config_lib.from_dict(dict(TINY, env={"bogus": 1}))
 
 
+def test_training_follower_overrides():
+    cfg = config_lib.override(config_lib.from_dict(TINY), **{"wbc.max_iter": 5, "wbc.fast_path": False})
+    fc = cfg.follower_config()
+    assert fc.max_iter == 5 and fc.fast_path is False and fc.stack == (("T1", "T2", "T3"), ("T4",))
+    with pytest.raises(ValueError, match="wbc.*max_itr"):
+        config_lib.from_dict(dict(TINY, wbc={"max_itr": 5}))
+    with pytest.raises(ValueError, match="wbc"):
+        config_lib.from_dict(dict(TINY, wbc={"kp": -1.0}))
+
+
 def test_experiment_configs_load():
     files = sorted((REPO / "experiments").glob("*.json"))
     assert {f.stem for f in files} >= {"cpu_small", "flat", "rough", "flat_pd", "e2e", "rma"}

@@ -82,6 +82,9 @@ class TrainConfig:
     name: str = "default"
     env: dict = dataclasses.field(default_factory=dict)  # EnvConfig overrides
     follower: str = "pd"  # 'pd' | 'wbc'
+    # Overrides of the training follower's FollowerConfig (follower/config.py), e.g.
+    # {"max_iter": 8, "fast_path": false}; validated like a follower config file.
+    wbc: dict = dataclasses.field(default_factory=dict)
     num_envs: int = 16
     unroll_length: int = 24
     total_steps: int = 100_000  # env steps; rounded up to whole iterations
@@ -101,6 +104,7 @@ class TrainConfig:
     def __post_init__(self):
         if self.follower not in ("pd", "wbc"):
             raise ValueError(f"follower must be 'pd' or 'wbc', got {self.follower!r}")
+        self.follower_config()  # raises ValueError naming a bad key or value
         if self.num_envs < 1 or self.unroll_length < 1:
             raise ValueError("num_envs and unroll_length must be >= 1")
         if self.num_envs % self.ppo.num_minibatches:
@@ -116,6 +120,15 @@ class TrainConfig:
     @property
     def num_iterations(self) -> int:
         return max(1, -(-self.total_steps // self.steps_per_iteration))
+
+    def follower_config(self):
+        """The whole-body follower's config for training: TRAINING_CONFIG with ``wbc`` applied."""
+        from wbcl_jax.follower.config import config_from_dict
+
+        try:
+            return config_from_dict(self.wbc)
+        except ValueError as e:
+            raise ValueError(f"wbc: {e}") from e
 
     def env_config(self):
         from wbcl_jax.envs import EnvConfig
@@ -194,7 +207,7 @@ def override(cfg: TrainConfig, **changes: Any) -> TrainConfig:
             if p not in node or not isinstance(node[p], dict):
                 raise ValueError(f"override {key!r}: no section {p!r}")
             node = node[p]
-        if parts[0] != "env" and parts[-1] not in node:
+        if parts[0] not in ("env", "wbc") and parts[-1] not in node:  # free-form override sections
             raise ValueError(f"override {key!r}: unknown key {parts[-1]!r}")
         node[parts[-1]] = value
     return from_dict(d, where="config (with overrides)")

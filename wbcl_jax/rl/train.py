@@ -55,7 +55,7 @@ class TrainState:
     iteration: jax.Array  # int32 ()
 
 
-def make_follower(name: str, spec):
+def make_follower(name: str, spec, wbc_config=None):
     if name == "pd":
         from wbcl_jax.follower import PDFollower
 
@@ -65,7 +65,7 @@ def make_follower(name: str, spec):
             from wbcl_jax.follower.wbc import WholeBodyFollower  # lazy: the QP stack is heavy to import
         except ImportError as e:
             raise ImportError(f"follower 'wbc' needs wbcl_jax.follower.wbc.WholeBodyFollower: {e}") from e
-        return WholeBodyFollower(spec)
+        return WholeBodyFollower(spec) if wbc_config is None else WholeBodyFollower(spec, wbc_config)
     raise ValueError(f"unknown follower {name!r}; use 'pd' or 'wbc'")
 
 
@@ -75,7 +75,7 @@ def make_env(cfg: TrainConfig):
 
     env_cfg = cfg.env_config()
     spec = robot_lib.robot_spec(robot_lib.load_model(env_cfg.scene))
-    return HexapodEnv(env_cfg, follower=make_follower(cfg.follower, spec))
+    return HexapodEnv(env_cfg, follower=make_follower(cfg.follower, spec, cfg.follower_config()))
 
 
 def _ppo_optimizer(cfg):
