@@ -160,7 +160,7 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
                              has_warm=warm is not None)
     args = (A, b, em, D, f, im, wa, wv, wr)
     if fast_path and min_norm:
-        x, iters, final_it, status, lstat, rank, working = _fast_or_full(core, rank_tol)(*args)
+        x, iters, final_it, status, lstat, rank, working = _fast_or_full(core, rank_tol, tuple(t.neq for t in tasks))(*args)
     else:
         x, iters, final_it, status, lstat, rank, working = core(*args)
 
@@ -173,7 +173,7 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank, working)
 
 
-def _fast_or_full(core, rank_tol):
+def _fast_or_full(core, rank_tol, neqs):
     """``core``'s signature and outputs, trying the checked equality cascade (``fast.py``) first.
 
     Unbatched, ``lax.cond`` runs only the branch taken: the full active-set solve costs nothing
@@ -184,7 +184,7 @@ def _fast_or_full(core, rank_tol):
     per-problem loop gives)."""
 
     def fast(A, b, em, D, f, im, wa, wv, wr):
-        x, ok, rank = equality_cascade(A, b, D, f, im, rank_tol)
+        x, ok, rank = equality_cascade(A, b, D, f, im, rank_tol, neqs)
         shapes = jax.eval_shape(core, A, b, em, D, f, im, wa, wv, wr)
         zeros = [jnp.zeros(s.shape, s.dtype) for s in shapes]
         zeros[0] = x.astype(shapes[0].dtype)

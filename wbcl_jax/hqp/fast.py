@@ -31,10 +31,11 @@ def check_tolerances(dtype):
     return 2e-5, 2e-3, 1e-10
 
 
-def equality_cascade(A, b, D, f, im, rank_tol: float):
+def equality_cascade(A, b, D, f, im, rank_tol: float, neqs=None):
     """Padded, masked stack (A (L, me, nx) with masked rows zeroed, b (L, me), D (L, mi, nx),
     f (L, mi), im (L, mi) bool). Returns ``(x, ok, rank)``: the minimum-norm equality-cascade
-    point, whether it passed the checks (so it is the HQP solution), and the held rank."""
+    point, whether it passed the checks (so it is the HQP solution), and the held rank.
+    ``neqs`` (static, per level): the real equality-row counts; levels with none are skipped."""
     L, me, nx = A.shape
     dtype = A.dtype
     feas_tol, stat_tol, rank_floor = check_tolerances(dtype)
@@ -44,9 +45,12 @@ def equality_cascade(A, b, D, f, im, rank_tol: float):
     N = jnp.eye(nx, dtype=dtype)
     Ns = []
     rank = jnp.zeros((), jnp.int32)
+    eq_levels = [k for k in range(L) if neqs is None or neqs[k] > 0]
     for k in range(L):  # static, L <= a handful
         Ak, bk = A[k], b[k]
         Ns.append(N)
+        if k not in eq_levels:
+            continue
         B = Ak @ N                                          # (me, nx), rows in the free space
         lam, V = jnp.linalg.eigh(B @ B.T)
         # Relative to the rows' own scale before projection (as Gram-Schmidt's per-row test), not
@@ -70,7 +74,7 @@ def equality_cascade(A, b, D, f, im, rank_tol: float):
     feasible = jnp.all(~im | (Dx - f <= feas_tol * (1.0 + jnp.abs(f) + dn * xn)))
     # Every level stationary in the null space of the levels above: N_k A_k^T (A_k x - b_k) = 0.
     stationary = jnp.array(True)
-    for k in range(L):
+    for k in eq_levels:
         w = A[k] @ x - b[k]
         g = Ns[k] @ (A[k].T @ w)
         an = jnp.linalg.norm(A[k])
