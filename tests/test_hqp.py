@@ -315,6 +315,24 @@ def test_fast_path_exact_where_it_answers(padded, results_f64, results_f32, dtyp
                 assert (int(np.sum(ri.iterations)) == 0) == bool(answered[i])
 
 
+def test_fast_path_compacted_batch_equals_loop(padded, results_f64):
+    """A batch where only a few problems need the active set (the compacted branch of the batching
+    rule: they are gathered, solved, scattered back) equals the per-problem answers."""
+    r0 = results_f64["small"]
+    probs = padded["small"][:150]
+    tight = np.array([_tight(p, r0.x[i]) for i, p in enumerate(probs)])
+    easy, hard = np.flatnonzero(~tight)[:14], np.flatnonzero(tight)[:2]
+    order = [int(i) for i in np.concatenate([easy[:7], hard[:1], easy[7:], hard[1:]])]   # 16: K = 4
+    with x64():
+        args = [jnp.asarray(np.stack([probs[i][j] for i in order])) for j in range(6)]
+        r = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(functools.partial(_one, fast=True)))(*args))
+    answered = (r.iterations.sum(axis=1) == 0) & (r.final_iterations == 0)
+    assert answered.sum() == 14
+    np.testing.assert_allclose(r.x, r0.x[order], rtol=1e-8, atol=1e-8)
+    for k in range(SMALL[0]):
+        np.testing.assert_allclose(r.w[k], r0.w[k][order], rtol=1e-8, atol=1e-8)
+
+
 def test_warm_start_equals_cold_start(padded, results_f64):
     """Warm-start a slightly perturbed copy of each problem (the next control step) from the
     solution of the original: same answer as solving it cold, in fewer iterations."""

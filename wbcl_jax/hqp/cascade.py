@@ -5,6 +5,7 @@ level that fixes whatever freedom is left."""
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import jax
@@ -115,7 +116,7 @@ def _warm_masks(warm_start, tasks, mi):
 
 def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = None,
           tol: Optional[float] = None, reg: Optional[float] = None, rank_tol: Optional[float] = None,
-          min_norm: bool = True, fast_path: bool = False) -> HQPResult:
+          min_norm: bool = True, fast_path: bool = False, compact: float = 0.25) -> HQPResult:
     """Solve the hierarchy ``tasks`` (highest priority first). Pure; shapes fixed at trace time;
     works under ``jit``/``vmap``; the dtype follows the inputs.
 
@@ -125,7 +126,8 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     finish with the minimum-norm x over the optimal set (otherwise x is the last level's iterate,
     which depends on the path); ``fast_path``: first try the closed-form equality cascade, exact
     when no inequality binds and checked (``fast.py``); the full solver runs only when the check
-    fails (per problem unbatched, per batch under ``vmap``). Needs ``min_norm``.
+    fails (per problem unbatched, per batch under ``vmap``). Needs ``min_norm``. ``compact``: under
+    ``vmap``, if at most this fraction of the batch needs the full solver, it runs on those alone.
     """
     tasks = list(tasks)
     if not tasks:
@@ -160,7 +162,7 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
                              has_warm=warm is not None)
     args = (A, b, em, D, f, im, wa, wv, wr)
     if fast_path and min_norm:
-        x, iters, final_it, status, lstat, rank, working = _fast_or_full(core, rank_tol, tuple(t.neq for t in tasks))(*args)
+        x, iters, final_it, status, lstat, rank, working = _fast_or_full(core, rank_tol, tuple(t.neq for t in tasks), compact)(*args)
     else:
         x, iters, final_it, status, lstat, rank, working = core(*args)
 
@@ -173,15 +175,16 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank, working)
 
 
-def _fast_or_full(core, rank_tol, neqs):
+def _fast_or_full(core, rank_tol, neqs, compact):
     """``core``'s signature and outputs, trying the checked equality cascade (``fast.py``) first.
 
     Unbatched, ``lax.cond`` runs only the branch taken: the full active-set solve costs nothing
     when the fast answer passes its checks. Under ``vmap`` a batched predicate would turn the
     cond into a select that runs both branches for everyone; the custom batching rule instead
-    decides once per batch: every problem fast -> done; otherwise the full solver runs on the
-    batch and each problem keeps the fast answer where its own check passed (the same answer a
-    per-problem loop gives)."""
+    decides once per batch: every problem fast -> done; at most ``compact`` of the batch refused
+    -> the full solver runs on those alone, gathered into a fixed-size sub-batch (the batched
+    factorisations then work on fewer matrices); more -> on the whole batch. Each problem keeps the
+    fast answer where its own check passed: the same answer a per-problem loop gives."""
 
     def fast(A, b, em, D, f, im, wa, wv, wr):
         x, ok, rank = equality_cascade(A, b, D, f, im, rank_tol, neqs)
@@ -207,7 +210,19 @@ def _fast_or_full(core, rank_tol, neqs):
             pick = lambda r, c: jnp.where(ok.reshape((-1,) + (1,) * (r.ndim - 1)), r, c)  # noqa: E731
             return tuple(pick(r, c) for r, c in zip(res, full))
 
-        out = jax.lax.cond(jnp.all(ok), lambda: res, with_full)
+        K = int(math.ceil(axis_size * compact))
+        n_bad = jnp.sum(~ok)
+        if 0 < K < axis_size:
+            def compacted():
+                # Fill with a refused problem: duplicates solve the same inputs, write the same values.
+                idx = jnp.nonzero(~ok, size=K, fill_value=jnp.argmax(~ok))[0]
+                full = jax.vmap(core)(*[a[idx] for a in args])
+                return tuple(r.at[idx].set(c) for r, c in zip(res, full))
+
+            branch = jnp.where(n_bad == 0, 0, jnp.where(n_bad <= K, 1, 2))
+            out = jax.lax.switch(branch, [lambda: res, compacted, with_full])
+        else:
+            out = jax.lax.cond(n_bad == 0, lambda: res, with_full)
         return out, tuple(True for _ in out)
 
     return fast_or_full
