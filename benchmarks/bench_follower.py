@@ -69,7 +69,7 @@ def make_inputs(spec, wbc, n, seed=1):
                          friction=jnp.full((n,), 0.8, jnp.float32))
 
 
-def bench_batched(m, spec, wbc, n, reps):
+def bench_batched(m, spec, wbc, n, reps, only_follower=False):
     mx = mjx.put_model(m)
     dx = standing_data(m, spec, n)
     inp = make_inputs(spec, wbc, n)
@@ -94,6 +94,15 @@ def bench_batched(m, spec, wbc, n, reps):
     t0 = time.perf_counter()
     jax.block_until_ready(follower(dx, inp, fs))
     c_f = time.perf_counter() - t0
+    if only_follower:  # skip the physics and control-step compiles (short device calls)
+        tf = timeit(lambda: follower(dx, inp, fs), reps)
+        _, st = follower(dx, inp, fs)
+        nan = float("nan")
+        return dict(envs=n, follower_ms=tf * 1e3, physics4_ms=nan, control_step_ms=nan, follower_over_physics=nan,
+                    compile_s=dict(follower=c_f), fallbacks=int(np.asarray(st.info.fallbacks).sum()),
+                    mean_iterations=float(np.asarray(st.info.iterations).mean()),
+                    fast_accepted=float(np.mean(np.asarray(st.info.iterations) == 0)),
+                    status_counts=np.bincount(np.asarray(st.info.status), minlength=3).tolist())
     t0 = time.perf_counter()
     jax.block_until_ready(physics(dx, tau0))
     c_p = time.perf_counter() - t0
@@ -168,6 +177,7 @@ def main():
     ap.add_argument("--fast-path", choices=("on", "off"), default="on", help="the HQP's checked equality cascade")
     ap.add_argument("--quick", action="store_true", help="2 envs, few reps (CPU smoke run)")
     ap.add_argument("--no-single", action="store_true")
+    ap.add_argument("--only-follower", action="store_true", help="batched: time the follower alone")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     if a.quick:
@@ -182,7 +192,7 @@ def main():
     res = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
                machine=platform.processor() or platform.machine(), stack=a.stack,
                eliminate=not a.no_eliminate, fast_path=a.fast_path, target_spread=a.target_spread, qp_levels=[list(l) for l in wbc.qp_levels])
-    res["batched"] = bench_batched(m, spec, wbc, a.envs, a.reps)
+    res["batched"] = bench_batched(m, spec, wbc, a.envs, a.reps, a.only_follower)
     if not a.no_single:
         res["single"] = bench_single(m, spec, wbc, max(a.reps, 50))
     b = res["batched"]
