@@ -108,6 +108,9 @@ def test_config_validation_errors(robot, tmp_path):
         config_from_dict({"torque_cap": 40.0}, spec=spec)
     with pytest.raises(ValueError, match="soil"):
         config_from_dict({"soil": "mud"})
+    with pytest.raises(ValueError, match="compact"):
+        config_from_dict({"compact": [0.25, 1.5]})
+    assert config_from_dict({"compact": [0.5]}).compact == (0.5,)
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"friction": 0.3}))
     with pytest.raises(ValueError, match="'friction'"):

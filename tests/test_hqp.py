@@ -325,12 +325,17 @@ def test_fast_path_compacted_batch_equals_loop(padded, results_f64):
     order = [int(i) for i in np.concatenate([easy[:7], hard[:1], easy[7:], hard[1:]])]   # 16: K = 4
     with x64():
         args = [jnp.asarray(np.stack([probs[i][j] for i in order])) for j in range(6)]
-        r = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(functools.partial(_one, fast=True)))(*args))
-    answered = (r.iterations.sum(axis=1) == 0) & (r.final_iterations == 0)
-    assert answered.sum() == 14
-    np.testing.assert_allclose(r.x, r0.x[order], rtol=1e-8, atol=1e-8)
-    for k in range(SMALL[0]):
-        np.testing.assert_allclose(r.w[k], r0.w[k][order], rtol=1e-8, atol=1e-8)
+        def tiers(A, b, D, f, em, im):  # K = 1, 4, 8 of 16: the 2 refused go to the K = 4 sub-batch
+            return solve([Task(A[k], b[k], D[k], f[k], em[k], im[k]) for k in range(A.shape[0])],
+                         fast_path=True, compact=(0.5, 1 / 16, 0.25))
+        runs = [jax.jit(jax.vmap(functools.partial(_one, fast=True)))(*args), jax.jit(jax.vmap(tiers))(*args)]
+    for r in runs:
+        r = jax.tree_util.tree_map(np.asarray, r)
+        answered = (r.iterations.sum(axis=1) == 0) & (r.final_iterations == 0)
+        assert answered.sum() == 14
+        np.testing.assert_allclose(r.x, r0.x[order], rtol=1e-8, atol=1e-8)
+        for k in range(SMALL[0]):
+            np.testing.assert_allclose(r.w[k], r0.w[k][order], rtol=1e-8, atol=1e-8)
 
 
 def test_warm_start_equals_cold_start(padded, results_f64):

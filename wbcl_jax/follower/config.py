@@ -79,6 +79,10 @@ class FollowerConfig:
     # First try the HQP's checked closed-form equality cascade (exact whenever no limit binds;
     # hqp/fast.py); the active-set solve runs only when the check fails (per batch under vmap).
     fast_path: bool = True
+    # Under vmap, when at most this fraction of the batch needs the active set, only those are
+    # solved, as a sub-batch of that size (H100, 4096 envs: full solve 65 ms on the whole batch,
+    # 27 ms for fast path + a quarter-batch full solve). Each entry compiles one more solver copy.
+    compact: tuple[float, ...] = (0.25, 0.5)
     fallback_kp: float = 80.0  # PD torque gains used if the QP fails [N m/rad]
     fallback_kd: float = 2.0  # [N m s/rad]
 
@@ -142,6 +146,8 @@ def _validate(c: FollowerConfig, spec: RobotSpec | None):
         _err("soil", f"unknown soil preset {c.soil!r}; known: {sorted(SOILS)}")
     if c.max_iter is not None and c.max_iter < 1:
         _err("max_iter", f"must be >= 1, got {c.max_iter}")
+    if not isinstance(c.compact, tuple) or not all(isinstance(v, (int, float)) and 0 < v < 1 for v in c.compact):
+        _err("compact", f"must be a list of fractions in (0, 1), got {c.compact!r}")
     names = set()
     for entry in c.joint_range:
         if len(entry) != 3:
@@ -193,8 +199,8 @@ def config_from_dict(d: Mapping[str, Any], base: FollowerConfig = TRAINING_CONFI
             if not isinstance(v, (list, tuple)) or not all(isinstance(l, (list, tuple)) for l in v):
                 _err(k, "must be a list of levels, each a list of task names")
             v = tuple(tuple(l) for l in v)
-        elif k == "tie_break":
-            v = tuple(v)
+        elif k in ("tie_break", "compact"):
+            v = tuple(v) if isinstance(v, (list, tuple)) else v
         elif k == "joint_range":
             if isinstance(v, Mapping):
                 items = []

@@ -116,7 +116,7 @@ def _warm_masks(warm_start, tasks, mi):
 
 def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = None,
           tol: Optional[float] = None, reg: Optional[float] = None, rank_tol: Optional[float] = None,
-          min_norm: bool = True, fast_path: bool = False, compact: float = 0.25) -> HQPResult:
+          min_norm: bool = True, fast_path: bool = False, compact=0.25) -> HQPResult:
     """Solve the hierarchy ``tasks`` (highest priority first). Pure; shapes fixed at trace time;
     works under ``jit``/``vmap``; the dtype follows the inputs.
 
@@ -126,8 +126,9 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     finish with the minimum-norm x over the optimal set (otherwise x is the last level's iterate,
     which depends on the path); ``fast_path``: first try the closed-form equality cascade, exact
     when no inequality binds and checked (``fast.py``); the full solver runs only when the check
-    fails (per problem unbatched, per batch under ``vmap``). Needs ``min_norm``. ``compact``: under
-    ``vmap``, if at most this fraction of the batch needs the full solver, it runs on those alone.
+    fails (per problem unbatched, per batch under ``vmap``). Needs ``min_norm``. ``compact`` (a fraction or a
+    tuple of them): under ``vmap``, if at most that fraction of the batch needs the full solver, it
+    runs on those alone, gathered into a sub-batch of that size (the smallest that fits).
     """
     tasks = list(tasks)
     if not tasks:
@@ -210,19 +211,22 @@ def _fast_or_full(core, rank_tol, neqs, compact):
             pick = lambda r, c: jnp.where(ok.reshape((-1,) + (1,) * (r.ndim - 1)), r, c)  # noqa: E731
             return tuple(pick(r, c) for r, c in zip(res, full))
 
-        K = int(math.ceil(axis_size * compact))
+        # Sub-batch sizes, smallest first; the smallest that holds every refused problem is used.
+        fracs = (compact,) if isinstance(compact, (int, float)) else tuple(compact)
+        Ks = sorted({int(math.ceil(axis_size * fr)) for fr in fracs if fr > 0} - {axis_size})
+        Ks = [K for K in Ks if K < axis_size]
         n_bad = jnp.sum(~ok)
-        if 0 < K < axis_size:
-            def compacted():
+
+        def compacted(K):
+            def run():
                 # Fill with a refused problem: duplicates solve the same inputs, write the same values.
                 idx = jnp.nonzero(~ok, size=K, fill_value=jnp.argmax(~ok))[0]
                 full = jax.vmap(core)(*[a[idx] for a in args])
                 return tuple(r.at[idx].set(c) for r, c in zip(res, full))
+            return run
 
-            branch = jnp.where(n_bad == 0, 0, jnp.where(n_bad <= K, 1, 2))
-            out = jax.lax.switch(branch, [lambda: res, compacted, with_full])
-        else:
-            out = jax.lax.cond(n_bad == 0, lambda: res, with_full)
+        branch = jnp.where(n_bad == 0, 0, 1 + jnp.sum(n_bad > jnp.asarray(Ks, jnp.int32)) if Ks else 1)
+        out = jax.lax.switch(branch, [lambda: res] + [compacted(K) for K in Ks] + [with_full])
         return out, tuple(True for _ in out)
 
     return fast_or_full
