@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# One training chunk in one device command, resumable across commands and machines.
+#
+# A full checkpoint at 4096 envs (~75 MB) cannot come back through $OUT, so each chunk starts from
+# the learner part of the last one (--init-from: parameters, optimisers, normaliser, curricula,
+# iteration; fresh envs) and returns its own learner part as $OUT/learner.tar (~5.5 MB).
+#
+# Usage on the device machine, from the repo root, after installing .whl (docs/benchmarks.md):
+#   bash benchmarks/device_train_chunk.sh CONFIG MINUTES [LEARNER_DIR]
+# Here, between chunks: mkdir -p .ckpt/flat && tar xf /work/.device/N/learner.tar -C .ckpt/flat
+# and carry [".whl", ".ckpt"] with LEARNER_DIR=.ckpt/flat/learner on the next call.
+set -u
+cfg=$1; minutes=$2; from=${3:-}
+export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
+OUT=${OUT:-out}; mkdir -p "$OUT"
+run=/tmp/train_chunk
+rm -rf "$run" "$OUT/learner"
+init=(); [ -n "$from" ] && init=(--init-from "$from")
+python3 -m wbcl_jax.train --config "$cfg" --out "$run" --chunk-minutes "$minutes" --keep 1 --log-every 5 \
+  --no-progress --learner-out "$OUT/learner" "${init[@]}" 2>&1 | grep -v -i -E "warp|^WARNING" | tail -20
+cp "$run/metrics.jsonl" "$run/status.json" "$OUT/" 2>/dev/null
+(cd "$OUT" && [ -d learner ] && tar cf learner.tar learner && rm -rf learner)
+python3 - "$run/metrics.jsonl" <<'EOF'
+import json, sys
+keys = ("env/reward", "env/lin_vel_error", "perf/env_steps_per_s", "curriculum/cmd_progress",
+        "env/episode_length", "env/follower_iterations")
+for line in list(open(sys.argv[1]))[-30:]:
+    r = json.loads(line)
+    print(r["iteration"], r["env_steps"], *[f"{k.split('/')[-1]}={r.get(k, float('nan')):.3f}" for k in keys])
+EOF
