@@ -107,7 +107,10 @@ class FollowerConfig:
 
 
 TRAINING_CONFIG = FollowerConfig()
-DEPLOYMENT_CONFIG = FollowerConfig(stack=DEPLOYMENT_STACK, control_dt=0.002)
+# At 500 Hz consecutive problems are close, and carrying the working sets pays (deployment loop,
+# untrained policy, 1 s on this CPU: mean active-set iterations a tick 1.77 -> 1.25, tick p99
+# 20.8 -> 13.3 ms), unlike at 50 Hz in training (see warm_start above).
+DEPLOYMENT_CONFIG = FollowerConfig(stack=DEPLOYMENT_STACK, control_dt=0.002, warm_start=True)
 
 
 def _err(field, msg):
