@@ -58,21 +58,26 @@ def standing_data(m, spec, n, seed=0):
     return jax.vmap(lambda q: dx.replace(qpos=q))(qpos)
 
 
-TARGET_SPREAD = [0.3]  # [rad] targets = default pose + U(-s, s); set by --target-spread
-
-
-def make_inputs(spec, wbc, n, seed=1):
+def make_inputs(spec, wbc, n, spread=0.3, seed=1):
+    """Targets = default pose + U(-spread, spread) rad (0.3: limits bind often; 0.02: near the pose)."""
     rng = np.random.default_rng(seed)
-    tgt = spec.default_pose + TARGET_SPREAD[0] * rng.uniform(-1, 1, (n, 18))
+    tgt = spec.default_pose + spread * rng.uniform(-1, 1, (n, 18))
     return FollowerInput(target=jnp.asarray(tgt, jnp.float32), kp=jnp.full((n, 18), wbc.kp, jnp.float32),
                          kd=jnp.full((n, 18), wbc.kd, jnp.float32), contact=jnp.ones((n, 6), jnp.float32),
                          friction=jnp.full((n,), 0.8, jnp.float32))
 
 
-def bench_batched(m, spec, wbc, n, reps, only_follower=False):
+def _solver_summary(st):
+    it = np.asarray(st.info.iterations)
+    return dict(fallbacks=int(np.asarray(st.info.fallbacks).sum()), mean_iterations=float(it.mean()),
+                fast_accepted=float(np.mean(it == 0)),
+                status_counts=np.bincount(np.asarray(st.info.status), minlength=3).tolist())
+
+
+def bench_batched(m, spec, wbc, n, reps, spread=0.3, only_follower=False):
     mx = mjx.put_model(m)
     dx = standing_data(m, spec, n)
-    inp = make_inputs(spec, wbc, n)
+    inp = make_inputs(spec, wbc, n, spread)
     fs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), wbc.init_state())
 
     follower = jax.jit(jax.vmap(lambda d, i, s: wbc(mx, d, i, s)))
@@ -99,10 +104,7 @@ def bench_batched(m, spec, wbc, n, reps, only_follower=False):
         _, st = follower(dx, inp, fs)
         nan = float("nan")
         return dict(envs=n, follower_ms=tf * 1e3, physics4_ms=nan, control_step_ms=nan, follower_over_physics=nan,
-                    compile_s=dict(follower=c_f), fallbacks=int(np.asarray(st.info.fallbacks).sum()),
-                    mean_iterations=float(np.asarray(st.info.iterations).mean()),
-                    fast_accepted=float(np.mean(np.asarray(st.info.iterations) == 0)),
-                    status_counts=np.bincount(np.asarray(st.info.status), minlength=3).tolist())
+                    compile_s=dict(follower=c_f), **_solver_summary(st))
     t0 = time.perf_counter()
     jax.block_until_ready(physics(dx, tau0))
     c_p = time.perf_counter() - t0
@@ -115,19 +117,16 @@ def bench_batched(m, spec, wbc, n, reps, only_follower=False):
     _, st = follower(dx, inp, fs)
     return dict(envs=n, follower_ms=tf * 1e3, physics4_ms=tp * 1e3, control_step_ms=tc * 1e3,
                 follower_over_physics=tf / tp, compile_s=dict(follower=c_f, physics=c_p, control=c_c),
-                fallbacks=int(np.asarray(st.info.fallbacks).sum()),
-                mean_iterations=float(np.asarray(st.info.iterations).mean()),
-                fast_accepted=float(np.mean(np.asarray(st.info.iterations) == 0)),
-                status_counts=np.bincount(np.asarray(st.info.status), minlength=3).tolist())
+                **_solver_summary(st))
 
 
-def bench_single(m, spec, wbc, reps):
+def bench_single(m, spec, wbc, reps, spread=0.3):
     d = mujoco.MjData(m)
     d.qpos[spec.qpos_adr] = spec.default_pose
     mujoco.mj_kinematics(m, d)
     d.qpos[2] -= d.site_xpos[spec.foot_site_ids][:, 2].min() - spec.foot_radius
     mujoco.mj_forward(m, d)
-    inp = jax.tree_util.tree_map(lambda a: a[0], make_inputs(spec, wbc, 1))
+    inp = jax.tree_util.tree_map(lambda a: a[0], make_inputs(spec, wbc, 1, spread))
     core = jax.jit(wbc.solve_terms)
     to32 = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), t)
     state = wbc.init_state()
@@ -186,15 +185,15 @@ def main():
     spec = robot_spec(m)
     base = TRAINING_CONFIG if a.stack == "training" else dataclasses.replace(DEPLOYMENT_CONFIG, control_dt=0.02)
     cfg = dataclasses.replace(base, eliminate_dynamics=not a.no_eliminate, fast_path=a.fast_path == "on")
-    TARGET_SPREAD[0] = a.target_spread
     wbc = WholeBodyFollower(spec, cfg)
     dev = jax.devices()[0]
     res = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
                machine=platform.processor() or platform.machine(), stack=a.stack,
-               eliminate=not a.no_eliminate, fast_path=a.fast_path, target_spread=a.target_spread, qp_levels=[list(l) for l in wbc.qp_levels])
-    res["batched"] = bench_batched(m, spec, wbc, a.envs, a.reps, a.only_follower)
+               eliminate=not a.no_eliminate, fast_path=a.fast_path, target_spread=a.target_spread,
+               qp_levels=[list(l) for l in wbc.qp_levels])
+    res["batched"] = bench_batched(m, spec, wbc, a.envs, a.reps, a.target_spread, a.only_follower)
     if not a.no_single:
-        res["single"] = bench_single(m, spec, wbc, max(a.reps, 50))
+        res["single"] = bench_single(m, spec, wbc, max(a.reps, 50), a.target_spread)
     b = res["batched"]
     print(f"\n| {res['device']} | stack {a.stack} | eliminate {res['eliminate']} | fast path {a.fast_path} "
           f"| target spread {a.target_spread} rad | envs {b['envs']} |")

@@ -126,9 +126,10 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     finish with the minimum-norm x over the optimal set (otherwise x is the last level's iterate,
     which depends on the path); ``fast_path``: first try the closed-form equality cascade, exact
     when no inequality binds and checked (``fast.py``); the full solver runs only when the check
-    fails (per problem unbatched, per batch under ``vmap``). Needs ``min_norm``. ``compact`` (a fraction or a
-    tuple of them): under ``vmap``, if at most that fraction of the batch needs the full solver, it
-    runs on those alone, gathered into a sub-batch of that size (the smallest that fits).
+    fails (per problem unbatched, per batch under ``vmap``). Needs ``min_norm``. ``compact`` (a
+    fraction or a tuple of them): under ``vmap``, if at most that fraction of the batch needs the
+    full solver, it runs on those alone, gathered into a sub-batch of that size (the smallest
+    that fits).
     """
     tasks = list(tasks)
     if not tasks:
@@ -163,7 +164,8 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
                              has_warm=warm is not None)
     args = (A, b, em, D, f, im, wa, wv, wr)
     if fast_path and min_norm:
-        x, iters, final_it, status, lstat, rank, working = _fast_or_full(core, rank_tol, tuple(t.neq for t in tasks), compact)(*args)
+        solver = _fast_or_full(core, rank_tol, tuple(t.neq for t in tasks), compact)
+        x, iters, final_it, status, lstat, rank, working = solver(*args)
     else:
         x, iters, final_it, status, lstat, rank, working = core(*args)
 
@@ -213,8 +215,7 @@ def _fast_or_full(core, rank_tol, neqs, compact):
 
         # Sub-batch sizes, smallest first; the smallest that holds every refused problem is used.
         fracs = (compact,) if isinstance(compact, (int, float)) else tuple(compact)
-        Ks = sorted({int(math.ceil(axis_size * fr)) for fr in fracs if fr > 0} - {axis_size})
-        Ks = [K for K in Ks if K < axis_size]
+        Ks = sorted({K for K in (int(math.ceil(axis_size * fr)) for fr in fracs) if 0 < K < axis_size})
         n_bad = jnp.sum(~ok)
 
         def compacted(K):
@@ -225,7 +226,9 @@ def _fast_or_full(core, rank_tol, neqs, compact):
                 return tuple(r.at[idx].set(c) for r, c in zip(res, full))
             return run
 
-        branch = jnp.where(n_bad == 0, 0, 1 + jnp.sum(n_bad > jnp.asarray(Ks, jnp.int32)) if Ks else 1)
+        # 0: all fast; 1..len(Ks): the smallest sub-batch that holds them; len(Ks) + 1: whole batch.
+        tier = jnp.sum(n_bad > jnp.asarray(Ks, jnp.int32)) if Ks else 0
+        branch = jnp.where(n_bad == 0, 0, 1 + tier)
         out = jax.lax.switch(branch, [lambda: res] + [compacted(K) for K in Ks] + [with_full])
         return out, tuple(True for _ in out)
 
