@@ -72,6 +72,10 @@ class EnvConfig:
     terrain_curriculum: bool = True  # used on the terrain_grid scene
     max_init_level: int = 3
     spawn_height: float = 0.19  # m above the terrain; the default pose stands at ~0.175
+    # The lowest foot starts this high above the terrain whatever the joint noise (then the trunk
+    # height follows): a foot spawned inside the ground kicks the robot over (docs/design.md).
+    # None: spawn_height for the trunk, as is.
+    spawn_clearance: float | None = 0.005
 
     def __post_init__(self):
         unknown = set(self.reward_weights) - set(PAPER_REWARD_WEIGHTS)

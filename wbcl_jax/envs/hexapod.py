@@ -189,8 +189,17 @@ class HexapodEnv(Env):
         else:
             data = data.replace(qpos=qpos, qvel=zeros_v, qacc=zeros_v, qacc_warmstart=zeros_v,
                                 ctrl=jnp.zeros_like(data.ctrl), time=jnp.zeros_like(data.time))
+        if self.cfg.spawn_clearance is not None:
+            # Lift or lower the trunk so the lowest foot clears the terrain by spawn_clearance.
+            data = mjx.kinematics(mx, data)
+            feet = data.site_xpos[self.spec.foot_site_ids]
+            gap = feet[:, 2] - self.spec.foot_radius - terrain.height(self.terrain, mx.hfield_data, feet[:, :2])
+            qpos = qpos.at[2].add(self.cfg.spawn_clearance - jnp.min(gap))
+            # Positions only; the next physics step recomputes everything else (as before).
+            data = data.replace(qpos=qpos, xpos=data.xpos.at[:, 2].add(qpos[2] - data.qpos[2]),
+                                site_xpos=data.site_xpos.at[:, 2].add(qpos[2] - data.qpos[2]))
         cmd = self._sample_command(k_cmd, cmd_progress)
-        # The robot spawns spawn_height - 0.175 m above the terrain: no foot touches it yet.
+        # The robot spawns with every foot above the terrain: none touches it yet.
         contact = jnp.zeros(6, bool)
         info.update({
             "rng": k_next,
@@ -270,17 +279,30 @@ class HexapodEnv(Env):
         inp = FollowerInput(target=target, kp=info["kp"], kd=info["kd"], contact=contact0.astype(jnp.float32),
                             friction=info["friction"])
 
+        hold = getattr(self.follower, "hold_torque", None)
+        qa, da, sim_dt = self.spec.qpos_adr, self.spec.dof_adr, self.sim_dt
+
         def solve(carry, _):
             data, fstate = carry
             tau, fstate = self.follower(mx, data, inp, fstate)
-            data = data.replace(ctrl=tau)
-            data = jax.lax.fori_loop(0, self.substeps_per_solve, lambda _, d: mjx.step(mx, d), data)
-            return (data, fstate), tau
+            if hold is None or self.substeps_per_solve == 1:
+                data = data.replace(ctrl=tau)
+                data = jax.lax.fori_loop(0, self.substeps_per_solve, lambda _, d: mjx.step(mx, d), data)
+                return (data, fstate), jnp.abs(tau)
+
+            # The follower's own feedback while its torque is held (WholeBodyFollower.hold_torque).
+            def sub(k, c):
+                d, peak = c
+                u = hold(tau, fstate, d.qpos[qa], d.qvel[da], k * sim_dt)
+                return mjx.step(mx, d.replace(ctrl=u)), jnp.maximum(peak, jnp.abs(u))
+
+            data, peak = jax.lax.fori_loop(0, self.substeps_per_solve, sub, (data, jnp.zeros_like(tau)))
+            return (data, fstate), peak
 
         (data, fstate), taus = jax.lax.scan(solve, (data0, info["follower_state"]), None,
                                             length=self.solves_per_step)
-        tau = taus[-1]
-        tau_abs_max = jnp.max(jnp.abs(taus), axis=0)
+        tau = data.ctrl  # the last torque applied (the reward's energy term)
+        tau_abs_max = jnp.max(taus, axis=0)
         # The whole-body follower reports PD fallbacks (solver failure, non-finite x) in its state.
         finfo = getattr(fstate, "info", None)
         fallback = jnp.asarray(getattr(finfo, "fallback", 0.0), jnp.float32)

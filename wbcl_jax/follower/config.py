@@ -83,6 +83,15 @@ class FollowerConfig:
     # solved, as a sub-batch of that size (H100, 4096 envs: full solve 65 ms on the whole batch,
     # 27 ms for fast path + a quarter-batch full solve). Each entry compiles one more solver copy.
     compact: tuple[float, ...] = (0.25, 0.5)
+    # Joint impedance around the solve's own predicted motion while its torque is held between
+    # solves (the env's physics substeps): tau_k = tau + hold_kp (q_pred - q) + hold_kd (qd_pred - qd),
+    # q_pred/qd_pred integrated from the solve's state and joint accelerations, clipped to the torque
+    # limits. The real robot's joint drives do this (feed-forward torque plus PD on the reference).
+    # Without it, a 50 Hz torque hold lets transients grow for 20 ms: with randomised spawns
+    # (0.1 rad joint noise) 7 of 16 envs fell within 1.2 s at zero action; 0 with it (docs/follower.md).
+    # 0, 0: pure zero-order hold.
+    hold_kp: float = 80.0  # [N m/rad]
+    hold_kd: float = 2.0  # [N m s/rad]
     fallback_kp: float = 80.0  # PD torque gains used if the QP fails [N m/rad]
     fallback_kd: float = 2.0  # [N m s/rad]
 
@@ -135,8 +144,10 @@ def _validate(c: FollowerConfig, spec: RobotSpec | None):
         v = getattr(c, f)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             _err(f, f"must be a positive number, got {v!r}")
-    if c.kd < 0:
-        _err("kd", f"must be >= 0, got {c.kd}")
+    for f in ("kd", "hold_kp", "hold_kd"):
+        v = getattr(c, f)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            _err(f, f"must be a number >= 0, got {v!r}")
     if not isinstance(c.horizon_periods, int) or c.horizon_periods < 1:
         _err("horizon_periods", f"must be an integer >= 1, got {c.horizon_periods!r}")
     for f in ("torque_cap", "velocity_limit", "sinkage_max", "fz_cap"):

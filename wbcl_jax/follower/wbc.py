@@ -37,6 +37,7 @@ from wbcl_jax.follower.config import (TRAINING_CONFIG, FollowerConfig, joint_lim
                                       velocity_limits)
 from wbcl_jax.robot import RobotSpec
 
+QDD_J = slice(T.NV - T.NJ, T.NV)  # the joints' part of qdd (the base's 6 come first)
 _INEQ_ROWS = {"T1": 0, "T2": 2 * T.NJ, "T3": 2 * T.NJ, "T4": 0, "T5": 0, "T6": 6 * 6, "T7": 0}
 
 
@@ -53,6 +54,7 @@ class WBCInfo:
 class WBCState:
     warm: hqp.HQPWarmStart  # previous active sets, per level (warm start)
     info: WBCInfo
+    ref: jax.Array  # (3, 18) the last solve's joint q, qd and qdd: the reference held between solves
 
 
 @struct.dataclass
@@ -104,12 +106,23 @@ class WholeBodyFollower:
         nin = [sum(_INEQ_ROWS[n] for n in lvl) for lvl in self.qp_levels]
         z = jnp.zeros((), jnp.int32)
         return WBCState(hqp.empty_warm_start(nin),
-                        WBCInfo(status=z, iterations=z, fallback=jnp.zeros((), bool), fallbacks=z, solves=z))
+                        WBCInfo(status=z, iterations=z, fallback=jnp.zeros((), bool), fallbacks=z, solves=z),
+                        jnp.zeros((3, T.NJ), jnp.float32))
 
     def __call__(self, model: mjx.Model, data: mjx.Data, inp: FollowerInput, state: WBCState):
         terms = terms_mjx(model, data, self.spec)
         tau, state, _ = self.solve_terms(terms, inp, state)
         return tau, state
+
+    def hold_torque(self, tau: jax.Array, state: WBCState, q: jax.Array, qd: jax.Array, t) -> jax.Array:
+        """Torque ``t`` seconds after the solve that returned ``tau`` (config.hold_kp/kd)."""
+        c = self.config
+        q0, qd0, qdd = state.ref[0], state.ref[1], state.ref[2]
+        q_pred = q0 + qd0 * t + 0.5 * qdd * t * t
+        qd_pred = qd0 + qdd * t
+        out = tau + c.hold_kp * (q_pred - q) + c.hold_kd * (qd_pred - qd)
+        lim = jnp.asarray(self.limits.tau_max, out.dtype)
+        return jnp.clip(out, -lim, lim)
 
     # Core, on terms from either back end ---------------------------------------------------
     def friction(self, inp: FollowerInput):
@@ -162,7 +175,9 @@ class WholeBodyFollower:
         info = WBCInfo(status=res.status.astype(jnp.int32), iterations=jnp.sum(res.iterations).astype(jnp.int32),
                        fallback=~ok, fallbacks=state.info.fallbacks + (~ok).astype(jnp.int32),
                        solves=state.info.solves + 1)
-        return tau, WBCState(new_warm, info), WBCSolution(x=x, tau=tau, stance=stance, mu=mu, result=res)
+        qdd = jnp.where(ok, jnp.nan_to_num(x[QDD_J]), 0.0)
+        ref = jnp.stack([terms.q, terms.qd, qdd]).astype(state.ref.dtype)
+        return tau, WBCState(new_warm, info, ref), WBCSolution(x=x, tau=tau, stance=stance, mu=mu, result=res)
 
     def solve_numpy(self, terms: DynamicsTerms, inp: FollowerInput, state: WBCState, dtype=jnp.float64):
         """Deployment path: terms from ``dynamics.terms_mujoco`` (numpy). Jit it once:
