@@ -376,3 +376,53 @@ def test_random_targets_never_pass_the_range(rollout):
     assert min((q - lo).min(), (hi - q).min()) < 0.1  # T2 slows joints down before the limit
     assert np.all(np.abs(rollout["tau"]) <= spec.torque_limit + 1e-5)
     assert np.all(np.isfinite(rollout["tau"]))
+
+
+def test_hold_torque_tracks_the_solves_predicted_motion(robot):
+    """Between solves the torque is the solve's plus joint impedance around its own prediction."""
+    _, spec = robot
+    wbc = WholeBodyFollower(spec, TRAIN_CAP)
+    st = wbc.init_state()
+    rng = np.random.default_rng(3)
+    q0, qd0, qdd = (jnp.asarray(rng.normal(size=18), jnp.float32) for _ in range(3))
+    st = st.replace(ref=jnp.stack([q0, qd0, qdd]))
+    tau = jnp.asarray(rng.uniform(-5, 5, 18), jnp.float32)
+    t = 0.01
+    q_pred, qd_pred = q0 + qd0 * t + 0.5 * qdd * t * t, qd0 + qdd * t
+    # on the predicted motion (and at t = 0) nothing is added
+    np.testing.assert_allclose(wbc.hold_torque(tau, st, q0, qd0, 0.0), tau, atol=1e-6)
+    np.testing.assert_allclose(wbc.hold_torque(tau, st, q_pred, qd_pred, t), tau, atol=1e-5)
+    # a joint behind its prediction is pushed forward, by hold_kp per radian
+    out = wbc.hold_torque(tau, st, q_pred - 0.01, qd_pred, t)
+    np.testing.assert_allclose(out - tau, TRAIN_CAP.hold_kp * 0.01, rtol=1e-3)
+    out = wbc.hold_torque(tau, st, q_pred, qd_pred + 0.5, t)
+    np.testing.assert_allclose(out - tau, -TRAIN_CAP.hold_kd * 0.5, rtol=1e-3)
+    # never past the configured torque cap
+    assert np.abs(np.asarray(wbc.hold_torque(tau, st, q_pred - 1.0, qd_pred, t))).max() <= CAP + 1e-6
+
+
+@pytest.mark.slow
+def test_randomised_spawns_stand_with_the_50hz_follower():
+    """Training env, whole-body follower once per policy step, every randomisation on, zero action.
+    Before the hold feedback and the spawn clearance, 7 of 16 envs fell within 1.2 s."""
+    from wbcl_jax.envs import EnvConfig, HexapodEnv
+
+    m = load_model("flat")
+    env = HexapodEnv(EnvConfig(scene="flat", history_length=4), follower=WholeBodyFollower(robot_spec(m)))
+    n = 8
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+    feet = np.asarray(s.pipeline_state.site_xpos[:, env.spec.foot_site_ids, 2]) - env.spec.foot_radius
+    np.testing.assert_allclose(feet.min(axis=1), env.cfg.spawn_clearance, atol=1e-5)  # lowest foot just clear
+
+    def roll(s):
+        def body(s, _):
+            s = env.step(s, jnp.zeros(env.action_size))
+            return s, s.metrics["terminated"]
+        return jax.lax.scan(body, s, None, length=40)
+
+    s, term = jax.jit(jax.vmap(roll))(s)
+    assert float(np.asarray(term).sum()) == 0.0
+    z = np.asarray(s.pipeline_state.qpos[:, 2])
+    # Within 2 cm of the nominal height, or a few cm lower where the feet spread on low friction
+    # (the training stack has no friction-cone task, T6; seed 0 env 0: mu 0.34, 0.144 m).
+    assert np.all(z > 0.13) and np.median(np.abs(z - 0.175)) < 0.01, z
