@@ -177,6 +177,8 @@ def main():
     ap.add_argument("--quick", action="store_true", help="2 envs, few reps (CPU smoke run)")
     ap.add_argument("--no-single", action="store_true")
     ap.add_argument("--only-follower", action="store_true", help="batched: time the follower alone")
+    ap.add_argument("--max-iter", default=None,
+                    help="comma list of active-set caps per level to time in turn (batched only), e.g. 12,6,4")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     if a.quick:
@@ -185,6 +187,19 @@ def main():
     spec = robot_spec(m)
     base = TRAINING_CONFIG if a.stack == "training" else dataclasses.replace(DEPLOYMENT_CONFIG, control_dt=0.02)
     cfg = dataclasses.replace(base, eliminate_dynamics=not a.no_eliminate, fast_path=a.fast_path == "on")
+    if a.max_iter:
+        # One batched row per cap, same states and targets, same process (the caps' speed/accuracy trade).
+        rows = {}
+        for cap in (int(v) for v in a.max_iter.split(",")):
+            w = WholeBodyFollower(spec, dataclasses.replace(cfg, max_iter=cap))
+            b = bench_batched(m, spec, w, a.envs, a.reps, a.target_spread, a.only_follower)
+            rows[cap] = b
+            print(f"max_iter {cap:3d}: follower {b['follower_ms']:.3f} ms, mean iterations {b['mean_iterations']:.1f}, "
+                  f"status {b['status_counts']}, fast path {100 * b['fast_accepted']:.0f} %", flush=True)
+        dev = jax.devices()[0]
+        write_json(a.out, dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
+                               stack=a.stack, target_spread=a.target_spread, max_iter=rows))
+        return
     wbc = WholeBodyFollower(spec, cfg)
     dev = jax.devices()[0]
     res = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,

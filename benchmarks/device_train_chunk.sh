@@ -6,18 +6,19 @@
 # iteration; fresh envs) and returns its own learner part as $OUT/learner.tar (~5.5 MB).
 #
 # Usage on the device machine, from the repo root, after installing .whl (docs/benchmarks.md):
-#   bash benchmarks/device_train_chunk.sh CONFIG MINUTES [LEARNER_DIR]
+#   bash benchmarks/device_train_chunk.sh CONFIG MINUTES [LEARNER_DIR|-] [TRAIN OPTIONS...]
+# ('-': no learner to start from; the options go to wbcl_jax.train, e.g. --set wbc.max_iter=6)
 # Here, between chunks: mkdir -p .ckpt/flat && tar xf /work/.device/N/learner.tar -C .ckpt/flat
 # and carry [".whl", ".ckpt"] with LEARNER_DIR=.ckpt/flat/learner on the next call.
 set -u
-cfg=$1; minutes=$2; from=${3:-}
+cfg=$1; minutes=$2; from=${3:-}; [ "$from" = "-" ] && from=; shift $(( $# < 3 ? $# : 3 ))
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
 OUT=${OUT:-out}; mkdir -p "$OUT"
 run=/tmp/train_chunk
 rm -rf "$run" "$OUT/learner"
 init=(); [ -n "$from" ] && init=(--init-from "$from")
 python3 -m wbcl_jax.train --config "$cfg" --out "$run" --chunk-minutes "$minutes" --keep 1 --log-every 5 \
-  --no-progress --learner-out "$OUT/learner" "${init[@]}" 2>&1 | grep -v -i -E "warp|^WARNING" | tail -20
+  --no-progress --learner-out "$OUT/learner" "${init[@]}" "$@" 2>&1 | grep -v -i -E "warp|^WARNING" | tail -20
 cp "$run/metrics.jsonl" "$run/status.json" "$OUT/" 2>/dev/null
 (cd "$OUT" && [ -d learner ] && tar cf learner.tar learner && rm -rf learner)
 python3 - "$run/metrics.jsonl" <<'EOF'
