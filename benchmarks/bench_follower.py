@@ -31,7 +31,7 @@ from wbcl_jax.follower.base import FollowerInput
 from wbcl_jax.follower.config import DEPLOYMENT_CONFIG, TRAINING_CONFIG
 from wbcl_jax.follower.wbc import WholeBodyFollower
 from wbcl_jax.robot import load_model, robot_spec
-from common import write_json  # benchmarks/ is on sys.path when a script here runs
+from common import machine, write_json  # benchmarks/ is on sys.path when a script here runs
 
 
 def timeit(fn, reps, warm=2):
@@ -196,9 +196,7 @@ def main():
             rows[cap] = b
             print(f"max_iter {cap:3d}: follower {b['follower_ms']:.3f} ms, mean iterations {b['mean_iterations']:.1f}, "
                   f"status {b['status_counts']}, fast path {100 * b['fast_accepted']:.0f} %", flush=True)
-        dev = jax.devices()[0]
-        write_json(a.out, dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
-                               stack=a.stack, target_spread=a.target_spread, max_iter=rows))
+        write_json(a.out, dict(machine(), stack=a.stack, target_spread=a.target_spread, max_iter=rows))
         return
     wbc = WholeBodyFollower(spec, cfg)
     dev = jax.devices()[0]

@@ -2,7 +2,6 @@
 
     python docs/media/make_flat_pd_gif.py
 """
-import numpy as np
 from wbcl_jax import robot, viz
 from wbcl_jax.baselines import policy_controller
 from wbcl_jax.deploy.interface import run_episode

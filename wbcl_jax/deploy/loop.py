@@ -38,7 +38,8 @@ from wbcl_jax import robot as robot_lib
 from wbcl_jax.deploy import sensors as sensors_lib
 from wbcl_jax.deploy.interface import Controller, EpisodeLog
 
-SPAWN_HEIGHT = 0.19  # m above the terrain, the env's (EnvConfig.spawn_height)
+SPAWN_HEIGHT = 0.19  # m above the terrain: EnvConfig.spawn_height (the env then lowers the trunk so the
+# lowest foot is spawn_clearance = 5 mm above the terrain; here the pose has no joint noise, so 1.5 cm)
 CONTACT_DISTANCE = 0.005  # m, the env's ground-truth contact rule (SafetyConfig.contact_distance)
 _FOOTPRINT = np.stack(np.meshgrid(np.linspace(-0.45, 0.45, 5), np.linspace(-0.45, 0.45, 5)), -1).reshape(-1, 2)
 _INIT_KEYS = ("qpos", "qvel", "xy", "yaw", "joint_pos")

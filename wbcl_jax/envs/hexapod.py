@@ -183,21 +183,14 @@ class HexapodEnv(Env):
         lo, hi = self.spec.joint_range[:, 0], self.spec.joint_range[:, 1]
         qj = jnp.clip(qj, lo, hi)
         qpos = jnp.concatenate([spawn_xy, (ground + self.cfg.spawn_height)[None], _yaw_quat(yaw), qj])
+        if self.cfg.spawn_clearance is not None:
+            qpos = self._clear_feet(mx, qpos)
         zeros_v = jnp.zeros(self.mx.nv)
         if data is None:
             data = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos, qvel=zeros_v))
         else:
             data = data.replace(qpos=qpos, qvel=zeros_v, qacc=zeros_v, qacc_warmstart=zeros_v,
                                 ctrl=jnp.zeros_like(data.ctrl), time=jnp.zeros_like(data.time))
-        if self.cfg.spawn_clearance is not None:
-            # Lift or lower the trunk so the lowest foot clears the terrain by spawn_clearance.
-            data = mjx.kinematics(mx, data)
-            feet = data.site_xpos[self.spec.foot_site_ids]
-            gap = feet[:, 2] - self.spec.foot_radius - terrain.height(self.terrain, mx.hfield_data, feet[:, :2])
-            qpos = qpos.at[2].add(self.cfg.spawn_clearance - jnp.min(gap))
-            # Positions only; the next physics step recomputes everything else (as before).
-            data = data.replace(qpos=qpos, xpos=data.xpos.at[:, 2].add(qpos[2] - data.qpos[2]),
-                                site_xpos=data.site_xpos.at[:, 2].add(qpos[2] - data.qpos[2]))
         cmd = self._sample_command(k_cmd, cmd_progress)
         # The robot spawns with every foot above the terrain: none touches it yet.
         contact = jnp.zeros(6, bool)
@@ -225,6 +218,12 @@ class HexapodEnv(Env):
         return State(data, obs, jnp.zeros(()), jnp.zeros(()), metrics, info)
 
     # ------------------------------------------------------------------ observations
+    def _clear_feet(self, mx, qpos):
+        """``qpos`` with the trunk moved vertically so the lowest foot is spawn_clearance above the terrain."""
+        feet = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=qpos)).site_xpos[self.spec.foot_site_ids]
+        gap = feet[:, 2] - self.spec.foot_radius - terrain.height(self.terrain, mx.hfield_data, feet[:, :2])
+        return qpos.at[2].add(self.cfg.spawn_clearance - jnp.min(gap))
+
     def _contacts(self, data: mjx.Data) -> jax.Array:
         """Ground-truth foot contact (6,) bool, from MJX's contact distances."""
         con = data._impl.contact

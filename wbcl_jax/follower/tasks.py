@@ -24,6 +24,7 @@ NX = NV + NF + NJ
 QDD = slice(0, NV)
 FRC = slice(NV, NV + NF)
 TAU = slice(NV + NF, NX)
+QDD_J = slice(NV - NJ, NV)  # the joints' accelerations (the base's 6 come first)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,7 +87,7 @@ def t2_kinematic_limits(t: DynamicsTerms, lim: Limits) -> Task:
     """[S_j; -S_j] qdd <= [qdd_max; -qdd_min]."""
     dt = t.M.dtype
     lo, up = t2_bounds(t, lim)
-    S = _sel(NJ, slice(6, NV), dt)
+    S = _sel(NJ, QDD_J, dt)
     A, b = _empty(dt)
     return Task(A, b, jnp.concatenate([S, -S]), jnp.concatenate([up, -lo]))
 
@@ -104,7 +105,7 @@ def t4_tracking(t: DynamicsTerms, target, kp, kd) -> Task:
     dt = t.M.dtype
     qdd_star = kp * (target - t.q) - kd * t.qd
     D, f = _empty(dt)
-    return Task(_sel(NJ, slice(6, NV), dt), qdd_star.astype(dt), D, f)
+    return Task(_sel(NJ, QDD_J, dt), qdd_star.astype(dt), D, f)
 
 
 def t5_contact_motion(t: DynamicsTerms, stance) -> Task:

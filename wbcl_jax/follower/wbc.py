@@ -37,7 +37,6 @@ from wbcl_jax.follower.config import (TRAINING_CONFIG, FollowerConfig, joint_lim
                                       velocity_limits)
 from wbcl_jax.robot import RobotSpec
 
-QDD_J = slice(T.NV - T.NJ, T.NV)  # the joints' part of qdd (the base's 6 come first)
 _INEQ_ROWS = {"T1": 0, "T2": 2 * T.NJ, "T3": 2 * T.NJ, "T4": 0, "T5": 0, "T6": 6 * 6, "T7": 0}
 
 
@@ -175,7 +174,7 @@ class WholeBodyFollower:
         info = WBCInfo(status=res.status.astype(jnp.int32), iterations=jnp.sum(res.iterations).astype(jnp.int32),
                        fallback=~ok, fallbacks=state.info.fallbacks + (~ok).astype(jnp.int32),
                        solves=state.info.solves + 1)
-        qdd = jnp.where(ok, jnp.nan_to_num(x[QDD_J]), 0.0)
+        qdd = jnp.where(ok, jnp.nan_to_num(x[T.QDD_J]), 0.0)
         ref = jnp.stack([terms.q, terms.qd, qdd]).astype(state.ref.dtype)
         return tau, WBCState(new_warm, info, ref), WBCSolution(x=x, tau=tau, stance=stance, mu=mu, result=res)
 
