@@ -88,7 +88,8 @@ class FollowerConfig:
     # q_pred/qd_pred integrated from the solve's state and joint accelerations, clipped to the torque
     # limits. The real robot's joint drives do this (feed-forward torque plus PD on the reference).
     # Without it, a 50 Hz torque hold lets transients grow for 20 ms: with randomised spawns
-    # (0.1 rad joint noise) 7 of 16 envs fell within 1.2 s at zero action; 0 with it (docs/follower.md).
+    # (0.1 rad joint noise) 7 of 16 envs fell within 1.2 s at zero action, 3 with it, 1 with it and
+    # EnvConfig.spawn_clearance (docs/design.md, benchmarks/follower_rollouts.py).
     # 0, 0: pure zero-order hold.
     hold_kp: float = 80.0  # [N m/rad]
     hold_kd: float = 2.0  # [N m s/rad]
