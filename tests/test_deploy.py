@@ -287,6 +287,32 @@ def test_wbc_controller_torques_within_limits(wbc_log, spec):
     assert np.abs(log.tau - np.clip(pd, -33.5, 33.5)).max() > 0.5
 
 
+def test_packed_follower_tick_matches_solve_terms(policy):
+    """The controller's packed tick (one float32 buffer in, one small vector out, the state kept
+    as the jitted call's arrays) gives the torques and solver info of ``jit(solve_terms)`` on the
+    separate arrays, tick by tick over an episode of a policy whose limits bind (active-set ticks
+    included), each path carrying its own warm-start state."""
+    ctrl = PolicyController(policy, "wbc")
+    f = ctrl.follower
+    calls = []
+    step = f.step
+    f.step = lambda *a: calls.append(a[:6]) or step(*a)
+    run_episode(ctrl, "flat", CMD, 0.04)
+    assert len(calls) >= 20
+    s_new, s_old = f.init_state(), f.init_state()
+    iters = 0
+    for a in calls:
+        tau, info, s_new = step(*a, s_new)
+        tau_ref, info_ref, s_old = f.step_unpacked(*a, s_old)
+        np.testing.assert_allclose(tau, tau_ref, atol=1e-6, rtol=0)
+        assert info == pytest.approx(info_ref, abs=1e-6)
+        for x, y in zip(jax.tree_util.tree_leaves(s_new), jax.tree_util.tree_leaves(s_old)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+        iters += info["iterations"]
+    assert iters > 0  # the active-set path ran, not only the fast path
+    assert f._tick._cache_size() == 1  # one compile: no retracing per tick
+
+
 def test_wbc_stands_the_robot_from_sensors_alone(spec):
     """No network (ConstantPolicy: default-pose targets, all feet in stance): the deployment stack,
     on dynamics built from the sensors only, holds the trunk where it stands."""

@@ -107,8 +107,59 @@ def policy_source(policy):
 
 
 # ---------------------------------------------------------------------------------- followers
+# The packed follower tick: every per-tick input of ``solve_terms`` in one float32 vector (the
+# dynamics terms, then the follower inputs), in this order and these shapes.
+_PACK_FIELDS = (("M", (24, 24)), ("h", (24,)), ("J", (18, 24)), ("Jdqd", (18,)), ("foot_pos", (6, 3)),
+                ("q", (18,)), ("qd", (18,)), ("qvel", (24,)), ("base_rot", (3, 3)),
+                ("target", (18,)), ("kp", (18,)), ("kd", (18,)), ("contact", (6,)), ("friction", ()))
+_PACK_SLICES: dict = {}
+_o = 0
+for _k, _shape in _PACK_FIELDS:
+    _n = int(np.prod(_shape, dtype=int))
+    _PACK_SLICES[_k] = (slice(_o, _o + _n), _shape)
+    _o += _n
+PACK_SIZE = _o  # 1261
+N_INFO = 4  # after the 18 torques: mu, status, iterations, fallback (as float32; exact small integers)
+_TERM_NAMES = tuple(k for k, _ in _PACK_FIELDS[:9])
+
+
+def pack_inputs(terms, target, kp, kd, contact, friction, out: np.ndarray | None = None) -> np.ndarray:
+    """The packed tick's input vector (float32, ``PACK_SIZE``), written into ``out`` if given."""
+    if out is None:
+        out = np.empty(PACK_SIZE, np.float32)
+    vals = {k: getattr(terms, k) for k in _TERM_NAMES}
+    vals.update(target=target, kp=kp, kd=kd, contact=contact, friction=friction)
+    for k, (sl, _) in _PACK_SLICES.items():
+        out[sl] = np.ravel(vals[k])  # float64 -> float32 on assignment: the same rounding as np.asarray(x, float32)
+    return out
+
+
+def packed_tick(wbc):
+    """``(buf (PACK_SIZE,) float32, state) -> (out (18 + N_INFO,) float32, new_state)``: one follower
+    tick of ``wbc.solve_terms`` on a packed input, with only what the controller reads as output
+    (torques, friction used, status, iterations, fallback); jit it once. Same computation as
+    ``solve_terms`` on the unpacked arrays (tests/test_deploy.py compares the two)."""
+    import jax.numpy as jnp
+
+    from wbcl_jax.dynamics import DynamicsTerms
+    from wbcl_jax.follower.base import FollowerInput
+
+    def tick(buf, state):
+        v = {k: buf[sl].reshape(shape) for k, (sl, shape) in _PACK_SLICES.items()}
+        terms = DynamicsTerms(**{k: v[k] for k in _TERM_NAMES})
+        inp = FollowerInput(target=v["target"], kp=v["kp"], kd=v["kd"], contact=v["contact"], friction=v["friction"])
+        tau, state, sol = wbc.solve_terms(terms, inp, state)
+        i = state.info
+        info = jnp.stack([jnp.asarray(a).astype(jnp.float32) for a in (sol.mu, i.status, i.iterations, i.fallback)])
+        return jnp.concatenate([tau.astype(jnp.float32), info]), state
+
+    return tick
+
+
 class _LiveWBC:
-    """``WholeBodyFollower.solve_terms`` jitted once per config (shared by all controllers)."""
+    """``WholeBodyFollower.solve_terms`` jitted once per config (shared by all controllers), called
+    as one packed tick: the inputs packed into one float32 buffer, the follower state kept as the
+    jitted call's own output arrays, one small output vector pulled back (see ``packed_tick``)."""
 
     _cache: dict = {}
 
@@ -120,16 +171,29 @@ class _LiveWBC:
         key = config
         if key not in self._cache:
             wbc = WholeBodyFollower(spec, config)
-            self._cache[key] = (wbc, jax.jit(wbc.solve_terms))
-        self.wbc, self._solve = self._cache[key]
+            self._cache[key] = (wbc, jax.jit(wbc.solve_terms), jax.jit(packed_tick(wbc)))
+        self.wbc, self._solve, self._tick = self._cache[key]
         self.config = config
         self.control_dt = config.control_dt
         self.kp, self.kd = config.kp, config.kd
+        self._buf = np.empty(PACK_SIZE, np.float32)
 
     def init_state(self):
-        return self.wbc.init_state()
+        import jax
+
+        # On the device once: the ticks then pass back the arrays the jitted call returned.
+        return jax.device_put(self.wbc.init_state())
 
     def step(self, terms, target, kp, kd, contact, friction, state):
+        out, state = self._tick(pack_inputs(terms, target, kp, kd, contact, friction, self._buf), state)
+        out = np.asarray(out)
+        info = {"mu": float(out[18]), "status": int(out[19]), "iterations": int(out[20]),
+                "fallback": bool(out[21])}
+        return out[:18].astype(np.float64), info, state
+
+    def step_unpacked(self, terms, target, kp, kd, contact, friction, state):
+        """The same tick through ``jax.jit(solve_terms)`` on separate arrays (the reference the
+        packed tick is tested against)."""
         import jax
 
         from wbcl_jax.follower.base import FollowerInput
