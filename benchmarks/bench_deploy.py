@@ -3,12 +3,15 @@
     python benchmarks/bench_deploy.py                       # untrained policy (cpu_small networks), 1 s
     python benchmarks/bench_deploy.py --checkpoint runs/flat --seconds 5 --out bench_deploy.json
     python benchmarks/bench_deploy.py --threads default     # XLA's own thread pool instead of one thread
+    python benchmarks/bench_deploy.py --cpu 1               # the whole process pinned to core 1
 
 Rows (wall time per call, closed loop on the MuJoCo plant, flat ground, standing/stepping in place):
   * "C-engine terms": dynamics.terms_mujoco on the controller's internal model (mj_fwdPosition,
     mj_fwdVelocity, M, J, Jdot qdot), alone;
   * "WBC follower tick": one follower tick of PolicyController (internal state from sensors, terms,
     jitted HQP solve of the deployment stack, conversion) - the 500 Hz budget is 2 ms, target p99 < 0.5 ms;
+  * the same split by whether the active-set solver iterated (a tick the checked equality cascade
+    answers needs none; the rest run the active set, mostly the landing transient after spawn);
   * "PD follower tick", "policy tick (50 Hz)": the other parts, for scale;
   * "controller tick": everything the controller does in a tick (follower + the policy on every 10th),
     as wall time and as the process's CPU time (on a shared machine the wall time mostly measures
@@ -26,6 +29,10 @@ import sys
 if "--threads" not in sys.argv or sys.argv[sys.argv.index("--threads") + 1] != "default":
     # Same as python -m wbcl_jax.deploy: one XLA thread (see wbcl_jax/deploy/__main__.py).
     os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+if "--cpu" in sys.argv:
+    # Before jax is imported: XLA's CPU client sizes its thread pool from the affinity (one thread).
+    os.sched_setaffinity(0, {int(sys.argv[sys.argv.index("--cpu") + 1])})
 
 import json  # noqa: E402
 import pathlib  # noqa: E402
@@ -83,13 +90,15 @@ def main(argv=None):
     ap.add_argument("--realtime-seconds", type=float, default=0.5, help="simulated seconds of the real-time runs")
     ap.add_argument("--command", type=float, nargs=3, default=(0.3, 0.0, 0.0))
     ap.add_argument("--threads", choices=("one", "default"), default="one", help="XLA CPU threads")
+    ap.add_argument("--cpu", type=int, metavar="N", help="pin the process to CPU core N (set before jax starts)")
     ap.add_argument("--out", help="write the results as JSON")
     a = ap.parse_args(argv)
 
     policy = make_policy(a.checkpoint)
     cmd = np.asarray(a.command)
     res = {"machine": machine(), "threads": a.threads, "seconds": a.seconds, "command": list(cmd),
-           "checkpoint": a.checkpoint or "untrained cpu_small networks", "load_avg_start": os.getloadavg()}
+           "checkpoint": a.checkpoint or "untrained cpu_small networks", "load_avg_start": os.getloadavg(),
+           "cpu_affinity": sorted(os.sched_getaffinity(0)), "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
     t0 = time.perf_counter()
     wbc = PolicyController(policy, "wbc")
@@ -103,6 +112,10 @@ def main(argv=None):
     iw, ip = log_w.info, log_p.info
     rows = [row("C-engine terms (terms_mujoco)", terms),
             row("WBC follower tick (deployment stack)", iw["follower_time"]),
+            row("WBC follower tick, ticks without active-set iterations",
+                np.asarray(iw["follower_time"])[np.asarray(iw["follower_iterations"]) == 0]),
+            row("WBC follower tick, ticks with active-set iterations",
+                np.asarray(iw["follower_time"])[np.asarray(iw["follower_iterations"]) > 0]),
             row("PD follower tick", ip["follower_time"]),
             row("policy tick (50 Hz, student + estimator)", np.asarray(iw["policy_time"])[iw["policy_tick"]]),
             row("controller tick, WBC", log_w.tick_time),
@@ -128,11 +141,15 @@ def main(argv=None):
     res["load_avg_end"] = os.getloadavg()
 
     print(f"## Deployment loop on the CPU ({res['machine']['date']}, jax {jax.__version__}, mujoco "
-          f"{mujoco.__version__}, XLA threads: {a.threads}, load avg {res['load_avg_start'][0]:.1f})\n")
+          f"{mujoco.__version__}, XLA threads: {a.threads}, CPUs {res['cpu_affinity']}, load avg {res['load_avg_start'][0]:.1f})\n")
     print(markdown_table(rows, ["what", "n", "p50 ms", "p99 ms", "max ms", "over 2 ms"]))
     print(f"\nWBC solver over the episode: {res['wbc_solver']}; "
           f"compile + warm-up {res['wbc_compile_and_warmup_s']:.1f} s")
     p99 = rows[1]["p99 ms"]
+    first = np.nonzero(np.asarray(iw["follower_iterations"]) > 0)[0]
+    res["wbc_solver"]["ticks_with_iterations"] = first.tolist()
+    print(f"ticks with active-set iterations: {len(first)} of {len(iw['follower_iterations'])}, at ticks "
+          f"{first.tolist()[:20]}{' ...' if len(first) > 20 else ''}")
     print(f"\nfollower tick p99 {p99:.3f} ms against the 0.5 ms target: {'met' if p99 < 0.5 else 'NOT met'}\n")
     print(markdown_table(rt, ["follower", "ticks", "simulated s", "wall s", "achieved Hz", "overrun ticks",
                               "keeps 500 Hz"]))

@@ -56,7 +56,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="FILE.npz", help="save the episode log (ground truth + controller info)")
     p.add_argument("--json", metavar="FILE", help="write the hazards and timing report as JSON")
     p.add_argument("--progress", action="store_true", help="print the robot's state every simulated second")
+    p.add_argument("--cpu", type=int, metavar="N",
+                   help="pin the process to CPU core N before JAX starts (its thread pool then has one "
+                        "thread on that core: WBC tick about half the latency, docs/deploy.md)")
     return p
+
+
+def pin_cpu(core: int) -> None:
+    """Run this process on one CPU core. Must come before JAX's first computation: XLA's CPU client
+    sizes its thread pool from the affinity when it starts, and its threads inherit the mask."""
+    if not hasattr(os, "sched_setaffinity"):
+        raise SystemExit("error: --cpu needs os.sched_setaffinity (Linux)")
+    os.sched_setaffinity(0, {int(core)})
 
 
 def resolve_config(args, spec):
@@ -84,6 +95,8 @@ def resolve_config(args, spec):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.cpu is not None:
+        pin_cpu(args.cpu)
     if not args.stand and not args.checkpoint:
         print("error: give --checkpoint PATH (or --stand for a policy-free plant check)", file=sys.stderr)
         return 2
