@@ -371,6 +371,26 @@ def test_pd_follower_uses_training_gains_and_overrides(policy):
     np.testing.assert_allclose(log.tau, np.clip(80 * (t - log.q) - 2 * log.qd, -5, 5), atol=1e-6)
 
 
+def test_wbc_tracks_with_the_policys_training_gains(policy, exports):
+    """A policy trained under the WBC is deployed with its T4 gains; a PD-trained one, and an explicit
+    follower_config, keep the deployment defaults."""
+    from wbcl_jax.follower import DEPLOYMENT_CONFIG
+    from wbcl_jax.rl import config as config_lib
+    from wbcl_jax.rl.policy import Policy
+
+    d = dict(policy.cfg.to_dict(), follower="wbc", wbc={"kp": 900.0, "kd": 55.0, "max_iter": 6})
+    wbc_pol = Policy(config_lib.from_dict(d), policy.params, policy.normalizer)
+    ctrl = PolicyController(wbc_pol, "wbc")
+    assert (ctrl.config.kp, ctrl.config.kd) == (900.0, 55.0) and (ctrl.follower.kp, ctrl.follower.kd) == (900.0, 55.0)
+    assert ctrl.config.stack == DEPLOYMENT_CONFIG.stack and ctrl.config.max_iter == DEPLOYMENT_CONFIG.max_iter
+    assert PolicyController(wbc_pol, "wbc", follower_config=DEPLOYMENT_CONFIG).config.kp == DEPLOYMENT_CONFIG.kp
+    assert PolicyController(policy, "wbc").config.kp == DEPLOYMENT_CONFIG.kp  # trained with PD
+    e = dexport.ExportedPolicy.load(exports[0])
+    assert e.trained_follower == "pd" and e.trained_gains is None
+    p = dexport.export_policy(wbc_pol, pathlib.Path(str(exports[0]).replace("policy.zip", "wbc_policy.zip")))
+    assert dexport.ExportedPolicy.load(p).trained_gains == (900.0, 55.0)
+
+
 # ---------------------------------------------------------------------------- config
 def test_example_configs_load(spec):
     files = sorted((REPO / "experiments" / "deploy").glob("*.*"))

@@ -8,7 +8,8 @@
   privileged input) gives the action and e_hat = [body velocity, 6 contact probabilities, mu];
   the joint targets a = q0 + action_scale * clip(action, -10, 10) are held until the next policy tick;
 * every follower tick (``control_dt``, 500 Hz):
-  - ``wbc``: the deployment stack (T1-T7, ``DEPLOYMENT_CONFIG`` + overrides) solved on dynamics terms
+  - ``wbc``: the deployment stack (T1-T7, ``DEPLOYMENT_CONFIG`` + overrides; T4's kp, kd those the
+    policy was trained with if it was trained under the WBC) solved on dynamics terms
     from the controller's own MuJoCo model of the robot (no terrain, contacts off), whose state is
     built from sensor values only: base orientation from the IMU, joints from the encoders, base
     angular velocity from the gyro, base linear velocity from e_hat (rotated to the world), base
@@ -57,6 +58,7 @@ class CheckpointPolicy:
         self.policy_dt = float(env_cfg.ctrl_dt)
         self.method = policy.cfg.networks.method
         self.trained_follower = policy.cfg.follower
+        self.trained_gains = trained_gains(policy.cfg.follower, policy.cfg.wbc)
         self._fn = policy.student_fn()
 
     def act(self, state, history):
@@ -77,10 +79,22 @@ class ConstantPolicy:
     policy_dt: float = 0.02
     method: str = "none"
     trained_follower: str = "none"
+    trained_gains: tuple[float, float] | None = None
 
     def act(self, state, history):
         e = np.concatenate([self.velocity, np.full(6, self.contact), [self.friction]])
         return np.zeros(18), e
+
+
+def trained_gains(follower: str, wbc: dict | None) -> tuple[float, float] | None:
+    """T4's (kp, kd) of the training follower, if the policy was trained under the WBC, else None.
+    The policy learned its targets for these gains, so the deployment stack tracks with them too."""
+    if follower != "wbc":
+        return None
+    from wbcl_jax.follower.config import config_from_dict
+
+    fc = config_from_dict({k: v for k, v in (wbc or {}).items() if k in ("kp", "kd")})
+    return float(fc.kp), float(fc.kd)
 
 
 _RUNNERS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -291,6 +305,9 @@ class PolicyController:
             self.config = None
         else:
             cfg = follower_config if follower_config is not None else DEPLOYMENT_CONFIG
+            gains = getattr(self.source, "trained_gains", None)
+            if follower_config is None and gains is not None:  # T4 as in training (see trained_gains)
+                cfg = dataclasses.replace(cfg, kp=gains[0], kd=gains[1])
             cfg = cfg.validate(self.spec)
             if overrides is not None:
                 d = read_file(overrides) if isinstance(overrides, (str, pathlib.Path)) else overrides

@@ -145,6 +145,12 @@ class ExportedPolicy:
     def trained_follower(self) -> str:
         return str(self.meta["trained_follower"])
 
+    @property
+    def trained_gains(self) -> tuple[float, float] | None:
+        from wbcl_jax.deploy.controllers import trained_gains
+
+        return trained_gains(self.trained_follower, self.meta.get("config", {}).get("wbc"))
+
     def act(self, state, history):
         a, e = self._call(np.asarray(state, np.float32), np.asarray(history, np.float32))
         return np.asarray(a), np.asarray(e)
