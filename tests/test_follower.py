@@ -111,11 +111,6 @@ def test_config_validation_errors(robot, tmp_path):
     with pytest.raises(ValueError, match="compact"):
         config_from_dict({"compact": [0.25, 1.5]})
     assert config_from_dict({"compact": [0.5]}).compact == (0.5,)
-    with pytest.raises(ValueError, match="horizon"):
-        config_from_dict({"horizon": 0})
-    with pytest.raises(ValueError, match="'horizon_periods'"):  # the old knob is refused, not ignored
-        config_from_dict({"horizon_periods": 10})
-    assert config_from_dict({"horizon": 1}).horizon == 1.0
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"friction": 0.3}))
     with pytest.raises(ValueError, match="'friction'"):
@@ -158,29 +153,6 @@ def test_t2_signs_keep_the_joint_inside(robot):
     np.testing.assert_allclose(q + qd * H + up * H**2 / 2, lim.q_max, atol=1e-5)
     np.testing.assert_allclose(q + qd * H + lo * H**2 / 2, lim.q_min, atol=1e-5)
     assert np.all(lo < up)
-
-
-def test_t2_horizon_is_one_time_in_both_stacks(robot):
-    """The 50 Hz training follower and the 500 Hz deployment follower bound a state's joint
-    accelerations alike: Dt is a time (0.02 s), not a number of control periods."""
-    _, spec = robot
-    lims = [WholeBodyFollower(spec, dataclasses.replace(c, use_velocity_limit=False)).limits
-            for c in (TRAINING_CONFIG, DEPLOYMENT_CONFIG)]
-    assert TRAINING_CONFIG.control_dt == 10 * DEPLOYMENT_CONFIG.control_dt
-    assert lims[0].horizon == lims[1].horizon == pytest.approx(0.02)
-    rng = np.random.default_rng(1)
-    q = rng.uniform(lims[0].q_min, lims[0].q_max)
-    qd = rng.standard_normal(18) * 3
-    t = dyn.DynamicsTerms(M=jnp.eye(24), h=jnp.zeros(24), J=jnp.zeros((18, 24)), Jdqd=jnp.zeros(18),
-                          foot_pos=jnp.zeros((6, 3)), q=jnp.asarray(q), qd=jnp.asarray(qd),
-                          qvel=jnp.zeros(24), base_rot=jnp.eye(3))
-    (lo0, up0), (lo1, up1) = (T.t2_bounds(t, lim) for lim in lims)
-    np.testing.assert_allclose(lo0, lo1, rtol=1e-6)
-    np.testing.assert_allclose(up0, up1, rtol=1e-6)
-    # A joint at 3 rad/s towards its limit, 0.1 rad away, may still accelerate: it needs only
-    # 0.06 rad to stop within Dt (with 0.2 s it would have to brake).
-    up = T.t2_bounds(t.replace(q=jnp.asarray(lims[0].q_max - 0.1), qd=jnp.full(18, 3.0)), lims[0])[1]
-    assert float(jnp.min(up)) > 0
 
 
 def test_elimination_satisfies_dynamics(robot):

@@ -50,10 +50,7 @@ class FollowerConfig:
     # Being lowest, it cannot degrade any level of the stack. () turns it off.
     tie_break: tuple[str, ...] = ("T5",)
     control_dt: float = 0.02  # follower period [s]: 50 Hz in training, 0.002 in deployment
-    # T2's deceleration horizon Delta t [s]. The paper's 10 control periods of the 500 Hz follower,
-    # kept as a time so training (50 Hz) sees the same constraint: 10 periods of 20 ms made any joint
-    # moving at v brake within 0.2 v rad of its limit, and a policy could not swing its legs (docs/design.md).
-    horizon: float = 0.02
+    horizon_periods: int = 10  # T2's deceleration horizon Delta t = horizon_periods * control_dt
     kp: float = 400.0  # default acceleration gains of T4: qdd* = kp (a - q) - kd qd [1/s^2]
     kd: float = 40.0  # [1/s]
     torque_cap: float | None = None  # [N m] lower software cap (e.g. 26.8); None: motor limit 33.5
@@ -98,6 +95,10 @@ class FollowerConfig:
     hold_kd: float = 2.0  # [N m s/rad]
     fallback_kp: float = 80.0  # PD torque gains used if the QP fails [N m/rad]
     fallback_kd: float = 2.0  # [N m s/rad]
+
+    @property
+    def horizon(self) -> float:
+        return self.horizon_periods * self.control_dt
 
     @property
     def levels(self) -> tuple[tuple[str, ...], ...]:
@@ -148,8 +149,8 @@ def _validate(c: FollowerConfig, spec: RobotSpec | None):
         v = getattr(c, f)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
             _err(f, f"must be a number >= 0, got {v!r}")
-    if not (isinstance(c.horizon, (int, float)) and math.isfinite(c.horizon) and c.horizon > 0):
-        _err("horizon", f"must be a positive time in seconds, got {c.horizon!r}")
+    if not isinstance(c.horizon_periods, int) or c.horizon_periods < 1:
+        _err("horizon_periods", f"must be an integer >= 1, got {c.horizon_periods!r}")
     for f in ("torque_cap", "velocity_limit", "sinkage_max", "fz_cap"):
         v = getattr(c, f)
         if v is not None and not (math.isfinite(v) and v > 0):
@@ -225,9 +226,9 @@ def config_from_dict(d: Mapping[str, Any], base: FollowerConfig = TRAINING_CONFI
                 v = tuple(items)
             else:
                 v = tuple(tuple(e) for e in v)
-        elif k == "max_iter" and isinstance(v, float) and v.is_integer():
+        elif k in ("horizon_periods", "max_iter") and isinstance(v, float) and v.is_integer():
             v = int(v)
-        elif isinstance(v, int) and not isinstance(v, bool) and k != "max_iter":
+        elif isinstance(v, int) and not isinstance(v, bool) and k not in ("horizon_periods", "max_iter"):
             v = float(v)
         kw[k] = v
     c = dataclasses.replace(base, **kw)
