@@ -60,11 +60,12 @@ def policy(a):
 
     pol = Policy.from_checkpoint(a.checkpoint)
     cfg = replace(pol.cfg.env_config(), commands={"fixed": (0.5, 0.0, 0.0)})
-    env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", kp=a.kp, kd=a.kd))
+    env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", kp=a.kp, kd=a.kd,
+                                            horizon_periods=a.horizon_periods))
     t0 = time.time()
     m = viz.rollout(env, 100, num_envs=32, act_fn=viz.policy_act_fn(pol)).metrics
     it = m["follower_iterations"]
-    print(f"{a.checkpoint} kp {a.kp} kd {a.kd}: terminations {m['terminated'].sum():.0f}, "
+    print(f"{a.checkpoint} kp {a.kp} kd {a.kd} T2 horizon {a.horizon_periods} periods: terminations {m['terminated'].sum():.0f}, "
           f"velocity error (2nd half) {m['lin_vel_error'][50:].mean():.3f} m/s, iterations mean {it.mean():.2f} "
           f"p90 {np.percentile(it, 90):.0f} max {it.max():.0f}, fast path {np.mean(it == 0):.2f}, "
           f"mean max torque {m['max_torque'].mean():.1f} N m, {time.time() - t0:.0f} s")
@@ -85,6 +86,8 @@ def main(argv=None):
     q.add_argument("--checkpoint", required=True)
     q.add_argument("--kp", type=float, default=TRAINING_CONFIG.kp, help="T4 gain [1/s^2]; 0: PD follower")
     q.add_argument("--kd", type=float, default=TRAINING_CONFIG.kd)
+    q.add_argument("--horizon-periods", type=int, default=TRAINING_CONFIG.horizon_periods,
+                   help="T2's deceleration horizon in follower periods (flat_stiff.json: 1)")
     a = p.parse_args(argv)
     (stand if a.mode == "stand" else policy)(a)
 
