@@ -447,3 +447,88 @@ def test_masked_rows_equal_removed_rows():
     r2 = solve([Task(A[em], b[em], D[im], f[im]), t2])
     np.testing.assert_allclose(np.asarray(r1.x), np.asarray(r2.x), atol=1e-4)
     assert np.all(np.asarray(r1.w[0])[~em] == 0) and np.all(np.asarray(r1.v[0])[~im] == 0)
+
+
+# ----------------------------------------------------------------------------- unbatched factor reuse
+
+def _unbatched_runs(probs, dtype, warm=None, reuse=True):
+    """Each problem solved unbatched (``lax.map``: no vmap, so ``solve`` takes its unbatched build,
+    which reuses a level's factorisation while the working set and hinge pattern are unchanged).
+    ``reuse=False``: the batched build (refactorise every step) run unbatched, for comparison."""
+    from unittest import mock
+
+    from wbcl_jax.hqp import cascade
+
+    npdt = np.float64 if dtype == "f64" else np.float32
+    args = [np.stack([p[j] for p in probs]) for j in range(6)]
+    args = [a.astype(npdt) if a.dtype != bool else a for a in args]
+    if warm is not None:
+        args += [np.asarray(warm[0]), np.asarray(warm[1])]
+
+    def one(a):
+        if warm is None:
+            return _one(*a)
+        ws = HQPWarmStart(tuple(a[6][k] for k in range(a[6].shape[0])), tuple(a[7][k] for k in range(a[7].shape[0])))
+        return _one(*a[:6], ws)
+
+    patch = contextlib.nullcontext() if reuse else mock.patch.object(cascade, "_by_batching", lambda cu, cb: cb)
+    ctx = x64() if dtype == "f64" else contextlib.nullcontext()
+    with ctx, patch:
+        r = jax.jit(lambda a: jax.lax.map(one, a))(args)   # a fresh function: traced under the patch
+        return jax.tree_util.tree_map(np.asarray, r)
+
+
+@pytest.mark.parametrize("dtype", ["f64", "f32"])
+def test_unbatched_factor_reuse_equals_refactorising(padded, dtype):
+    """The unbatched build (factor kept while the working set and hinge pattern stay the same)
+    gives exactly what refactorising every step gives, cold and warm-started, in float64 and
+    float32: the reused factor is the one that would be recomputed."""
+    n = 60
+    probs = padded["small"][:n]
+    cold_r = _unbatched_runs(probs, dtype)
+    cold_b = _unbatched_runs(probs, dtype, reuse=False)
+    np.testing.assert_array_equal(cold_r.x, cold_b.x)
+    np.testing.assert_array_equal(cold_r.iterations, cold_b.iterations)
+    np.testing.assert_array_equal(cold_r.status, cold_b.status)
+    # warm: every level jumps to the previous solution's working set (the jump's second try then
+    # repeats the accepted set: the case the reuse is for)
+    L = SMALL[0]
+    wa = np.stack([np.stack([cold_r.active[k][i] for k in range(L)]) for i in range(n)])
+    wv = np.stack([np.stack([cold_r.v[k][i] > 0 for k in range(L)]) for i in range(n)])
+    warm_r = _unbatched_runs(probs, dtype, (wa, wv))
+    warm_b = _unbatched_runs(probs, dtype, (wa, wv), reuse=False)
+    np.testing.assert_array_equal(warm_r.x, warm_b.x)
+    np.testing.assert_array_equal(warm_r.iterations, warm_b.iterations)
+    assert np.all(np.isfinite(warm_r.x)) and np.all(np.isfinite(cold_r.x))
+
+
+def test_unbatched_equals_batched_and_reuse_triggers(padded, results_f64):
+    """The unbatched build agrees with the batched solve (the suite's reference results) on 100
+    random hierarchies, and it does skip factorisations: counted, fewer than Newton solves (on the
+    follower's warm-started deployment problems about half are skipped, docs/hqp.md)."""
+    from unittest import mock
+
+    from wbcl_jax.hqp import active_set
+
+    n = 100
+    probs = padded["small"][:n]
+    r = _unbatched_runs(probs, "f64")
+    ref = results_f64["small"]
+    scale = 1 + np.abs(ref.x[:n]).max(axis=1)
+    assert np.max(np.abs(r.x - ref.x[:n]).max(axis=1) / scale) <= 1e-8
+    np.testing.assert_array_equal(r.status, ref.status[:n])
+
+    counts = {"factor": 0, "solve": 0}
+
+    def counted(name, fn):
+        def wrapped(*a, **k):
+            jax.debug.callback(lambda: counts.__setitem__(name, counts[name] + 1))
+            return fn(*a, **k)
+        return wrapped
+
+    with mock.patch.object(active_set, "eqp_factor", counted("factor", active_set.eqp_factor)), \
+            mock.patch.object(active_set, "eqp_solve", counted("solve", active_set.eqp_solve)):
+        _unbatched_runs(probs[:20], "f64")
+        jax.effects_barrier()
+    assert counts["solve"] > 0
+    assert counts["factor"] < counts["solve"], counts   # cold random stacks: ~18 % skipped (242 of 295)

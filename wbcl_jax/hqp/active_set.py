@@ -25,7 +25,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .linalg import eqp_step
+from .linalg import EQPFactor, eqp_factor, eqp_solve
 
 STATUS_OK = 0
 STATUS_MAX_ITER = 1
@@ -39,6 +39,11 @@ class LevelParams(NamedTuple):
     reg: float        # proximal weight relative to the level's scale
     dep_tol: float    # a hard row blocks only if G_i p > dep_tol |p| (keeps the working set independent)
     lam_tol: float    # multipliers above -lam_tol (1 + |g|) count as non-negative
+    # Keep the last step's factorisation and reuse it (lax.cond) while the working set and the
+    # hinge pattern are unchanged. Exact (the same factor would be recomputed), and a saving only
+    # where cond runs one branch: unbatched. Under vmap a batched cond runs both, so the batched
+    # solver leaves it off (cascade.solve picks the variant per call; see there).
+    reuse: bool = False
 
 
 def _objective(A, b, D, f, x):
@@ -94,6 +99,7 @@ class LevelState(NamedTuple):
     done: jnp.ndarray
     status: jnp.ndarray
     stall: jnp.ndarray
+    cache: object = None    # params.reuse: ((H, EQPFactor), slots, soft) of the last factorisation, else None
 
 
 def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=None):
@@ -112,9 +118,14 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
     # Scale-relative tolerances: eps against the largest eigenvalue of the level's Gauss-Newton
     # Hessian (the rounding of P H P grows with it), and the residual scale rho for the rounding
     # floor of the objective.
-    HA = A.T @ A
-    lmax = _lambda_max(HA + D.T @ D)
-    eps = params.reg * jnp.where(lmax > 0, lmax, 1.0)
+    if params.reg == 0.0:
+        # No proximal term (the minimum-norm level): eps is exactly 0 whatever lambda_max is,
+        # so the power iteration is skipped.
+        eps = jnp.zeros((), dtype)
+    else:
+        HA = A.T @ A
+        lmax = _lambda_max(HA + D.T @ D)
+        eps = params.reg * jnp.where(lmax > 0, lmax, 1.0)
     phi0 = _objective(A, b, D, f, x)
     u = jnp.finfo(dtype).eps
     nA, nD, nb, nf = (jnp.sqrt(jnp.sum(M * M)) for M in (A, D, b, f))
@@ -133,19 +144,39 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
     M = Z[: me + mi]
     ones_e = jnp.ones(me, dtype)
 
-    def newton(x, slots, soft, zx=None):
-        zx = Z @ x - zt if zx is None else zx
+    def factor(slots, soft):
+        # Everything of a Newton step that depends only on the working set and the hinge pattern.
         occ = (slots >= 0).astype(dtype)
         C = G[jnp.maximum(slots, 0)]
         wts = jnp.concatenate([ones_e, soft.astype(dtype)])
-        g = M.T @ (zx[: me + mi] * wts)
         H = (M * wts[:, None]).T @ M + eps * eye
+        return H, eqp_factor(H, N, C, occ)
+
+    def newton(x, slots, soft, zx=None, F=None):
+        H, fac = factor(slots, soft) if F is None else F
+        zx = Z @ x - zt if zx is None else zx
+        occ = (slots >= 0).astype(dtype)
+        wts = jnp.concatenate([ones_e, soft.astype(dtype)])
+        g = M.T @ (zx[: me + mi] * wts)
         dh = -zx[me + mi:][jnp.maximum(slots, 0)]
-        return (g, H) + eqp_step(H, g, N, C, occ, dh, eps)
+        return (g, H) + eqp_solve(fac, H, g, occ, dh, eps)
+
+    def cached_factor(cache, slots, soft):
+        # (unbatched only) the cached factor if its key is this (slots, soft), else a new one.
+        F, k_slots, k_soft = cache
+        same = jnp.all(k_slots == slots) & jnp.all(k_soft == soft)
+        return jax.lax.cond(same, lambda: F, lambda: factor(slots, soft))
+
+    def empty_cache():
+        # A key no working set matches (slots are >= -1): the first lookup factorises.
+        z = jnp.zeros((nx, nx), dtype)
+        F = (z, EQPFactor(z, jnp.zeros((slots.shape[0], nx), dtype), z, jnp.zeros((), dtype)))
+        return F, jnp.full(slots.shape, -2, slots.dtype), jnp.zeros(mi, bool)
 
     def in_working_set(slots):
         return jnp.zeros(G.shape[0], bool).at[jnp.maximum(slots, 0)].max(slots >= 0)
 
+    cache = empty_cache() if params.reuse else None
     if warm is not None:
         # Jump to the guessed solution; the iteration below then starts from it. When the jump
         # lands outside a hard row not in the guess (the targets moved and one more row binds),
@@ -158,7 +189,13 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         # regularisation puts under exactly dependent rows (sqrt(1e2 eps)) by a wide margin.
         grow_piv = max(1e-3, 30.0 * math.sqrt(1e2 * float(jnp.finfo(dtype).eps)))
         for attempt in range(2):
-            _, _, p, _, piv, _ = newton(x, slots_try, soft0)
+            F = None
+            if cache is not None:
+                # The second try repeats the first's working set where the first was accepted
+                # (a refinement step from its end point): the factor is the first's.
+                F = factor(slots_try, soft0) if attempt == 0 else cached_factor(cache, slots_try, soft0)
+                cache = (F, slots_try, soft0)
+            _, _, p, _, piv, _ = newton(x, slots_try, soft0, F=F)
             xj = x + p
             inW = in_working_set(slots_try)
             gap = jnp.where(hmask & ~inW, G @ xj - h, -jnp.inf)
@@ -187,7 +224,10 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         zx = Z @ x - zt
         r, sx, gx = zx[:me], zx[me: me + mi], zx[me + mi:]
         soft = sx > 0
-        g, H, p, lam, _, gp = newton(x, slots, soft, zx)
+        F = None
+        if params.reuse:
+            F = cached_factor(st.cache, slots, soft)
+        g, H, p, lam, _, gp = newton(x, slots, soft, zx, F)
         occ = slots >= 0
         # The projected gradient, not g, against p: g's large component along the held rows would
         # otherwise swamp the directional derivative with rounding.
@@ -227,10 +267,11 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         full = step & blocked & ~free[j_free]          # more active rows than slots: cannot happen in exact arithmetic
         done = ~finite | (stationary & ~drop) | full
         status = jnp.where(~finite | full, STATUS_NUMERICAL, st.status)
-        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop)
+        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop,
+                          None if F is None else (F, slots, soft))
 
     st = LevelState(x, slots, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), jnp.int32),
-                    jnp.zeros((), bool))
+                    jnp.zeros((), bool), cache)
     st = jax.lax.while_loop(cond, body, st)
     status = jnp.where(st.done, st.status, STATUS_MAX_ITER)
     return st.x, st.slots, st.it, status

@@ -160,14 +160,19 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
         wr = jnp.zeros((L + 1, L * mi), bool)
     else:
         wa, wv, wr = warm
-    core = functools.partial(_solve_padded, params=params, rank_tol=rank_tol, min_norm=min_norm,
-                             has_warm=warm is not None)
+    # Two builds of the same solver: unbatched, each level keeps its last factorisation while the
+    # working set and hinge pattern stay the same (lax.cond, exact); batched (under vmap a cond
+    # runs both branches) it refactorises every step, as before. ``_by_batching`` picks per call.
+    core_b = functools.partial(_solve_padded, params=params, rank_tol=rank_tol, min_norm=min_norm,
+                               has_warm=warm is not None)
+    core_u = functools.partial(_solve_padded, params=params._replace(reuse=True), rank_tol=rank_tol,
+                               min_norm=min_norm, has_warm=warm is not None)
     args = (A, b, em, D, f, im, wa, wv, wr)
     if fast_path and min_norm:
-        solver = _fast_or_full(core, rank_tol, tuple(t.neq for t in tasks), compact)
-        x, iters, final_it, status, lstat, rank, working = solver(*args)
+        solver = _fast_or_full(core_u, core_b, rank_tol, tuple(t.neq for t in tasks), compact)
     else:
-        x, iters, final_it, status, lstat, rank, working = core(*args)
+        solver = _by_batching(core_u, core_b)
+    x, iters, final_it, status, lstat, rank, working = solver(*args)
 
     active_all = working[L].reshape(L, mi)
     w, v, act = [], [], []
@@ -178,8 +183,30 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank, working)
 
 
-def _fast_or_full(core, rank_tol, neqs, compact):
-    """``core``'s signature and outputs, trying the checked equality cascade (``fast.py``) first.
+def _broadcast_args(axis_size, in_batched, args):
+    return [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, bt in zip(args, in_batched)]
+
+
+def _by_batching(core_u, core_b):
+    """``core_u`` when called unbatched, ``jax.vmap(core_b)`` under ``vmap`` (a custom batching
+    rule): the two compute the same function, ``core_u`` with ``lax.cond`` shortcuts that pay
+    only where cond runs one branch."""
+
+    @jax.custom_batching.custom_vmap
+    def run(*args):
+        return core_u(*args)
+
+    @run.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        out = jax.vmap(core_b)(*_broadcast_args(axis_size, in_batched, args))
+        return out, tuple(True for _ in out)
+
+    return run
+
+
+def _fast_or_full(core_u, core_b, rank_tol, neqs, compact):
+    """``core``'s signature and outputs (``core_u`` unbatched, ``core_b`` under ``vmap``, see
+    ``_by_batching``), trying the checked equality cascade (``fast.py``) first.
 
     Unbatched, ``lax.cond`` runs only the branch taken: the full active-set solve costs nothing
     when the fast answer passes its checks. Under ``vmap`` a batched predicate would turn the
@@ -191,7 +218,7 @@ def _fast_or_full(core, rank_tol, neqs, compact):
 
     def fast(A, b, em, D, f, im, wa, wv, wr):
         x, ok, rank = equality_cascade(A, b, D, f, im, rank_tol, neqs)
-        shapes = jax.eval_shape(core, A, b, em, D, f, im, wa, wv, wr)
+        shapes = jax.eval_shape(core_b, A, b, em, D, f, im, wa, wv, wr)
         zeros = [jnp.zeros(s.shape, s.dtype) for s in shapes]
         zeros[0] = x.astype(shapes[0].dtype)
         zeros[5] = rank.astype(shapes[5].dtype)
@@ -201,15 +228,15 @@ def _fast_or_full(core, rank_tol, neqs, compact):
     def fast_or_full(A, b, em, D, f, im, wa, wv, wr):
         args = (A, b, em, D, f, im, wa, wv, wr)
         res, ok = fast(*args)
-        return jax.lax.cond(ok, lambda: res, lambda: core(*args))
+        return jax.lax.cond(ok, lambda: res, lambda: core_u(*args))
 
     @fast_or_full.def_vmap
     def _rule(axis_size, in_batched, *args):
-        args = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, bt in zip(args, in_batched)]
+        args = _broadcast_args(axis_size, in_batched, args)
         res, ok = jax.vmap(fast)(*args)
 
         def with_full():
-            full = jax.vmap(core)(*args)
+            full = jax.vmap(core_b)(*args)
             pick = lambda r, c: jnp.where(ok.reshape((-1,) + (1,) * (r.ndim - 1)), r, c)  # noqa: E731
             return tuple(pick(r, c) for r, c in zip(res, full))
 
@@ -222,7 +249,7 @@ def _fast_or_full(core, rank_tol, neqs, compact):
             def run():
                 # Fill with a refused problem: duplicates solve the same inputs, write the same values.
                 idx = jnp.nonzero(~ok, size=K, fill_value=jnp.argmax(~ok))[0]
-                full = jax.vmap(core)(*[a[idx] for a in args])
+                full = jax.vmap(core_b)(*[a[idx] for a in args])
                 return tuple(r.at[idx].set(c) for r, c in zip(res, full))
             return run
 

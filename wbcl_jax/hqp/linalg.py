@@ -4,6 +4,8 @@ on GPUs, see ../shared/FACTS.md); everything is matmuls, Cholesky and short loop
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
@@ -61,7 +63,27 @@ def eqp_step(H, g, N, C, occ, dh, eps=0.0, sweeps=2):
     Returns the step, the multipliers of the slots (for ``min f s.t. C x <= h``: >= 0 at an
     optimum), the smallest pivot of the Gram factor (an independence check for warm starts) and
     the projected gradient P g.
+
+    The same as ``eqp_solve(eqp_factor(H, N, C, occ), H, g, occ, dh, eps, sweeps)``: the factor
+    depends only on (H, N, the working rows), so a caller whose working set and Hessian did not
+    change since the last step can keep it and pay only the solve.
     """
+    return eqp_solve(eqp_factor(H, N, C, occ), H, g, occ, dh, eps, sweeps)
+
+
+class EQPFactor(NamedTuple):
+    """What ``eqp_step`` factorises: the projector ``P`` onto null(E) and null(C), ``GCt`` =
+    Gram^{-1} Ct (slots x nx), the Cholesky factor ``Lk`` of P H P + (I - P), and the smallest
+    pivot ``piv`` of the working rows' Gram factor."""
+
+    P: jnp.ndarray
+    GCt: jnp.ndarray
+    Lk: jnp.ndarray
+    piv: jnp.ndarray
+
+
+def eqp_factor(H, N, C, occ) -> EQPFactor:
+    """The factorisations of ``eqp_step`` (everything that does not depend on g or dh)."""
     nx = H.shape[0]
     eye = jnp.eye(nx, dtype=H.dtype)
     ns = C.shape[0]
@@ -80,9 +102,15 @@ def eqp_step(H, g, N, C, occ, dh, eps=0.0, sweeps=2):
     R = Lg @ L2                                                            # Ct = R U^T on occupied slots
     # Gram^{-1} Ct = R^{-T} U^T
     GCt = solve_triangular(R, U.T, lower=True, trans=1)
-    ph = GCt.T @ (dh * occ)                      # min-norm step onto the slot targets
     K = P @ H @ P + (eye - P)
     Lk = jnp.linalg.cholesky(K)
+    return EQPFactor(P, GCt, Lk, jnp.min(jnp.diag(Lg)))
+
+
+def eqp_solve(F: EQPFactor, H, g, occ, dh, eps=0.0, sweeps=2):
+    """``eqp_step`` on a factor from ``eqp_factor`` (same H, N and working rows)."""
+    P, GCt, Lk = F.P, F.GCt, F.Lk
+    ph = GCt.T @ (dh * occ)                      # min-norm step onto the slot targets
     rhs = -(P @ (g + H @ ph))
     py = cho_solve(Lk, rhs[:, None])[:, 0]
     # Iterative refinement towards the unregularised step (H - eps I), reusing the factor: each
@@ -95,4 +123,4 @@ def eqp_step(H, g, N, C, occ, dh, eps=0.0, sweeps=2):
     py = P @ py                                  # drop rounding outside range(P)
     p = ph + py
     lam = -(GCt @ (H @ p + g))
-    return p, lam, jnp.min(jnp.diag(Lg)), P @ g
+    return p, lam, F.piv, P @ g
