@@ -144,19 +144,20 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
     M = Z[: me + mi]
     ones_e = jnp.ones(me, dtype)
 
-    def factor(slots, soft):
+    def weights(slots, soft):
+        return (slots >= 0).astype(dtype), jnp.concatenate([ones_e, soft.astype(dtype)])
+
+    def factor(slots, soft, occ_wts=None):
         # Everything of a Newton step that depends only on the working set and the hinge pattern.
-        occ = (slots >= 0).astype(dtype)
+        occ, wts = weights(slots, soft) if occ_wts is None else occ_wts
         C = G[jnp.maximum(slots, 0)]
-        wts = jnp.concatenate([ones_e, soft.astype(dtype)])
         H = (M * wts[:, None]).T @ M + eps * eye
         return H, eqp_factor(H, N, C, occ)
 
     def newton(x, slots, soft, zx=None, F=None):
-        H, fac = factor(slots, soft) if F is None else F
+        occ, wts = weights(slots, soft)
+        H, fac = factor(slots, soft, (occ, wts)) if F is None else F
         zx = Z @ x - zt if zx is None else zx
-        occ = (slots >= 0).astype(dtype)
-        wts = jnp.concatenate([ones_e, soft.astype(dtype)])
         g = M.T @ (zx[: me + mi] * wts)
         dh = -zx[me + mi:][jnp.maximum(slots, 0)]
         return (g, H) + eqp_solve(fac, H, g, occ, dh, eps)

@@ -198,7 +198,8 @@ def _by_batching(core_u, core_b):
 
     @run.def_vmap
     def _rule(axis_size, in_batched, *args):
-        out = jax.vmap(core_b)(*_broadcast_args(axis_size, in_batched, args))
+        # Unbatched arguments stay unbatched (in_axes None): the same program plain vmap gave.
+        out = jax.vmap(core_b, in_axes=tuple(0 if bt else None for bt in in_batched), axis_size=axis_size)(*args)
         return out, tuple(True for _ in out)
 
     return run
