@@ -9,6 +9,16 @@ gathers/scatters, sorts, argmin/max); elementwise ops mostly fuse, so heavy is t
 
     python benchmarks/profile_hqp.py            # training stack (T1 eliminated), 36 variables
     python benchmarks/profile_hqp.py --n 20 --json out.json
+    python benchmarks/profile_hqp.py --stack deployment --batch 8
+
+Two builds are counted: unbatched (what a single robot runs: each level keeps its last
+factorisation while the working set and hinge pattern stay the same, a ``lax.cond``) and batched
+(``vmap`` over ``--batch`` problems, what the GPU runs: no cond, refactorise every step). For the
+unbatched build a cond counts as its refactorising branch weighted by the measured share of
+lookups that missed (factorisations counted at run time with a callback), the rest as the cheap
+branch; "unbatched, every lookup missing" is the upper bound. Batched while loops use the same
+mean trip counts (under vmap a loop runs to the batch's slowest member, so the real GPU count is
+higher; the comparison between code versions is what this is for).
 
 Also prints the CPU float64 latency per solve, cold and warm-started from the previous step.
 """
@@ -16,6 +26,7 @@ Also prints the CPU float64 latency per solve, cold and warm-started from the pr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import time
@@ -25,6 +36,7 @@ import time
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
 import jax
+import jax.extend  # noqa: F401  (jax.extend.core, for the jaxpr walk)
 import jax.numpy as jnp
 import numpy as np
 
@@ -50,35 +62,38 @@ def _sub_jaxprs(eqn):
                     yield u
 
 
-def count(jaxpr, while_trips, path="", report=None, depth=0):
+def count(jaxpr, while_trips, path="", report=None, depth=0, cond_weight=None):
     """(total, heavy) primitive count of ``jaxpr`` with loops multiplied out. ``while_trips``:
-    a list consumed in order of appearance of while loops (their mean trip counts)."""
+    a list consumed in order of appearance of while loops (their mean trip counts).
+    ``cond_weight``: None counts a cond as its most expensive branch; a number w in [0, 1] as
+    w x the most expensive + (1 - w) x the cheapest (w: the share of executions that took it)."""
     tot = heavy = 0
     for eqn in jaxpr.eqns:
         name = eqn.primitive.name
         if name == "while":
-            bt, bh = count(eqn.params["body_jaxpr"].jaxpr, while_trips, path + "/while", report, depth + 1)
-            ct, ch = count(eqn.params["cond_jaxpr"].jaxpr, while_trips, path + "/while.cond", None, depth + 1)
+            bt, bh = count(eqn.params["body_jaxpr"].jaxpr, while_trips, path + "/while", report, depth + 1, cond_weight)
+            ct, ch = count(eqn.params["cond_jaxpr"].jaxpr, while_trips, path + "/while.cond", None, depth + 1, cond_weight)
             n = while_trips.pop(0) if while_trips else 1.0
             if report is not None:
                 report.append((depth, f"while (trips {n:.1f})", bt + ct, bh + ch, n))
             tot += n * (bt + ct); heavy += n * (bh + ch)
         elif name == "scan":
-            bt, bh = count(eqn.params["jaxpr"].jaxpr, while_trips, path + "/scan", report, depth + 1)
+            bt, bh = count(eqn.params["jaxpr"].jaxpr, while_trips, path + "/scan", report, depth + 1, cond_weight)
             n = eqn.params["length"]
             if report is not None:
                 report.append((depth, f"scan (length {n})", bt, bh, n))
             tot += n * bt; heavy += n * bh
         elif name == "cond":
-            best = (0, 0)
-            for br in eqn.params["branches"]:
-                best = max(best, count(br.jaxpr, while_trips, path + "/cond", None, depth + 1))
-            tot += best[0]; heavy += best[1]
+            cs = [count(br.jaxpr, list(while_trips), path + "/cond", None, depth + 1, cond_weight)
+                  for br in eqn.params["branches"]]
+            hi, lo = max(cs), min(cs)
+            w = 1.0 if cond_weight is None else cond_weight
+            tot += w * hi[0] + (1 - w) * lo[0]; heavy += w * hi[1] + (1 - w) * lo[1]
         else:
             subs = list(_sub_jaxprs(eqn))
             if subs:
                 for s in subs:
-                    t, h = count(s, while_trips, path + "/" + name, report, depth)
+                    t, h = count(s, while_trips, path + "/" + name, report, depth, cond_weight)
                     tot += t; heavy += h
             else:
                 tot += 1; heavy += int(name in HEAVY)
@@ -135,6 +150,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=20, help="problem instances for the timing")
     ap.add_argument("--stack", default="training", choices=["training", "deployment"])
+    ap.add_argument("--batch", type=int, default=8, help="problems in the vmapped (batched) build counted")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
@@ -167,7 +183,46 @@ def main():
         stc.append(int(rc.status)); stw.append(int(rw.status))
     itc, itw = np.mean(itc, 0), np.mean(itw, 0)
 
-    res = dict(jax=jax.__version__, levels=[dict(A=list(a), D=list(d)) for a, d in shapes],
+    # Factorisations and Newton solves per solve (unbatched build), counted at run time.
+    from unittest import mock
+    from wbcl_jax.hqp import active_set
+    calls = {"factor": 0, "solve": 0}
+
+    def counted(name, fn):
+        def wrapped(*a, **k):
+            jax.debug.callback(lambda: calls.__setitem__(name, calls[name] + 1))
+            return fn(*a, **k)
+        return wrapped
+
+    n_lv = len(probs[0]) + 1
+    fact = {}
+    if hasattr(active_set, "eqp_factor"):
+        patches = (mock.patch.object(active_set, "eqp_factor", counted("factor", active_set.eqp_factor)),
+                   mock.patch.object(active_set, "eqp_solve", counted("solve", active_set.eqp_solve)))
+    else:  # before the factor/solve split: every Newton step factorised
+        patches = (mock.patch.object(active_set, "eqp_step",
+                                     counted("factor", counted("solve", active_set.eqp_step))), contextlib.nullcontext())
+    with patches[0], patches[1]:
+        cold_c = jax.jit(lambda lv: solve(to_tasks(lv)))
+        warm_c = jax.jit(lambda lv, ws: solve(to_tasks(lv), warm_start=ws))
+        for label in ("cold", "warm"):
+            f_ = s_ = 0.0
+            for lv, nxt in pairs[1:]:
+                rc = cold(lv)                      # the uncounted build: the warm start only
+                jax.block_until_ready(rc)
+                jax.effects_barrier()
+                c0 = dict(calls)
+                jax.block_until_ready(cold_c(nxt) if label == "cold" else warm_c(nxt, rc.warm))
+                jax.effects_barrier()
+                f_ += calls["factor"] - c0["factor"]; s_ += calls["solve"] - c0["solve"]
+            # attempt 0 of each level's warm jump factorises unconditionally; every other
+            # factorisation is a cache lookup that missed
+            n = len(pairs) - 1
+            f_, s_ = f_ / n, s_ / n
+            fixed = n_lv if label == "warm" else 0
+            fact[label] = dict(factorisations=f_, newton_solves=s_,
+                               miss_share=max(0.0, (f_ - fixed) / max(s_ - fixed, 1e-9)))
+    res = dict(jax=jax.__version__, fact=fact, levels=[dict(A=list(a), D=list(d)) for a, d in shapes],
                cold_ms=1e3 * float(np.median(tc)), warm_ms=1e3 * float(np.median(tw)),
                compile_s=dict(cold=c_cold, warm=c_warm), iters_cold=itc.tolist(), iters_warm=itw.tolist(),
                status_cold=stc, status_warm=stw, profile={})
@@ -184,17 +239,29 @@ def main():
         n_act = float(sum(np.sum(a) for a in r.active))
         trips = [float(np.mean(its[:-1])), float(np.mean(live)),
                  float(np.mean([n_act if l else 0.0 for l in live])), float(its[-1])]
-        tot, hv = count(jxp, trips, report=rep)
-        res["profile"][label] = dict(total=tot, heavy=hv, loops=[dict(depth=d, loop=s, body_total=t, body_heavy=h)
-                                                                 for d, s, t, h, _ in rep])
+        tot, hv = count(jxp, list(trips), report=rep, cond_weight=fact[label]["miss_share"])
+        tot_u, hv_u = count(jxp, list(trips))
+        # batched: vmap over --batch copies (the batching rule's build; same trip counts)
+        bat = lambda a: jnp.broadcast_to(a, (args.batch,) + a.shape)  # noqa: E731
+        bargs = jax.tree_util.tree_map(bat, args_)
+        jb = jax.make_jaxpr(jax.vmap(fn))(*bargs).jaxpr
+        tot_b, hv_b = count(jb, list(trips))
+        res["profile"][label] = dict(total=tot, heavy=hv, total_all_miss=tot_u, heavy_all_miss=hv_u,
+                                     batched_total=tot_b, batched_heavy=hv_b,
+                                     loops=[dict(depth=d, loop=s, body_total=t, body_heavy=h)
+                                            for d, s, t, h, _ in rep])
     print(f"follower HQP ({args.stack} stack), levels (A, D) shapes: {shapes}")
     print(f"CPU float64, jax {jax.__version__}: cold {res['cold_ms']:.2f} ms, warm {res['warm_ms']:.2f} ms "
           f"(median over {len(tc)} problems of the best of 3); compile {c_cold:.1f} s / {c_warm:.1f} s")
     print(f"iterations per level (+ min-norm) cold {np.round(itc, 1).tolist()}, warm {np.round(itw, 1).tolist()}")
     print(f"status cold {np.bincount(stc, minlength=3).tolist()}, warm {np.bincount(stw, minlength=3).tolist()}")
     for label in ("cold", "warm"):
-        p = res["profile"][label]
-        print(f"\n{label}: sequential ops per solve: {p['total']:.0f} total, {p['heavy']:.0f} heavy")
+        p, fc = res["profile"][label], res["fact"][label]
+        print(f"\n{label}: factorisations per solve (unbatched) {fc['factorisations']:.1f} for "
+              f"{fc['newton_solves']:.1f} Newton solves (share of cache lookups that missed {fc['miss_share']:.2f})")
+        print(f"{label}: sequential ops per solve, unbatched: {p['total']:.0f} total, {p['heavy']:.0f} heavy "
+              f"(every lookup missing: {p['total_all_miss']:.0f} / {p['heavy_all_miss']:.0f}); "
+              f"batched (vmap {args.batch}): {p['batched_total']:.0f} / {p['batched_heavy']:.0f}")
         for l in p["loops"]:
             print(f"  {'  ' * l['depth']}{l['loop']}: body {l['body_total']:.0f} ops ({l['body_heavy']:.0f} heavy)")
     if args.json:
