@@ -19,6 +19,7 @@ from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -121,6 +122,22 @@ def test_heightfield_scene_spawns_on_the_terrain(spec):
     assert not log.fell
     assert log.foot_contact[-1].sum() >= 5
     np.testing.assert_allclose(log.foot_force[-20:, :, 2].sum(1).mean(), spec.total_mass * 9.81, rtol=0.1)
+
+
+@pytest.mark.parametrize("scene", ["flat", "rough"])
+def test_spawn_puts_the_lowest_foot_at_the_clearance(scene):
+    """As in the env: the lowest foot starts SPAWN_CLEARANCE above the terrain under it."""
+    from wbcl_jax.deploy.loop import SPAWN_CLEARANCE, Plant, default_qpos
+
+    plant = Plant(scene)
+    for xy in (np.zeros(2), np.array([1.3, -0.7])):
+        qpos = default_qpos(plant, 0.4, xy)
+        d = mujoco.MjData(plant.model)
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(plant.model, d)
+        feet = d.site_xpos[np.asarray(plant.spec.foot_site_ids)]
+        gap = feet[:, 2] - plant.spec.foot_radius - plant.terrain_height(feet[:, :2])
+        assert gap.min() == pytest.approx(SPAWN_CLEARANCE, abs=1e-9) and gap.max() < 0.05
 
 
 def test_fall_is_detected_and_stops_the_episode():

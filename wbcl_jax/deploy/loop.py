@@ -38,8 +38,8 @@ from wbcl_jax import robot as robot_lib
 from wbcl_jax.deploy import sensors as sensors_lib
 from wbcl_jax.deploy.interface import Controller, EpisodeLog
 
-SPAWN_HEIGHT = 0.19  # m above the terrain: EnvConfig.spawn_height (the env then lowers the trunk so the
-# lowest foot is spawn_clearance = 5 mm above the terrain; here the pose has no joint noise, so 1.5 cm)
+SPAWN_HEIGHT = 0.19  # m above the terrain: EnvConfig.spawn_height, before the clearance below
+SPAWN_CLEARANCE = 0.005  # m, EnvConfig.spawn_clearance: the trunk is then moved so the lowest foot is this high
 CONTACT_DISTANCE = 0.005  # m, the env's ground-truth contact rule (SafetyConfig.contact_distance)
 _FOOTPRINT = np.stack(np.meshgrid(np.linspace(-0.45, 0.45, 5), np.linspace(-0.45, 0.45, 5)), -1).reshape(-1, 2)
 _INIT_KEYS = ("qpos", "qvel", "xy", "yaw", "joint_pos")
@@ -171,7 +171,8 @@ class Plant:
 
 
 def default_qpos(plant: Plant, yaw: float, xy: np.ndarray) -> np.ndarray:
-    """The env's spawn: default pose, trunk SPAWN_HEIGHT above the highest terrain under the footprint."""
+    """The env's spawn: default pose, trunk SPAWN_HEIGHT above the highest terrain under the footprint,
+    then moved vertically so the lowest foot is SPAWN_CLEARANCE above the terrain."""
     c, s = math.cos(yaw), math.sin(yaw)
     ground = float(np.max(plant.terrain_height(xy + _FOOTPRINT @ np.array([[c, s], [-s, c]]))))
     qpos = np.zeros(plant.model.nq)
@@ -179,6 +180,14 @@ def default_qpos(plant: Plant, yaw: float, xy: np.ndarray) -> np.ndarray:
     qpos[2] = ground + SPAWN_HEIGHT
     qpos[3:7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
     qpos[plant.spec.qpos_adr] = plant.spec.default_pose
+    # As the env does (HexapodEnv._clear_feet), so a policy starts from the state it was trained on
+    # (before: the lowest foot 1.5 cm up, the pose having no joint noise).
+    d = mujoco.MjData(plant.model)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(plant.model, d)
+    feet = d.site_xpos[np.asarray(plant.spec.foot_site_ids)]
+    gap = feet[:, 2] - plant.spec.foot_radius - plant.terrain_height(feet[:, :2])
+    qpos[2] += SPAWN_CLEARANCE - float(np.min(gap))
     return qpos
 
 
@@ -320,4 +329,4 @@ def run_episode(controller: Controller, scene, command, duration: float, *, seed
     return log
 
 
-__all__ = ["run_episode", "Plant", "PlantOptions", "Truth", "SPAWN_HEIGHT", "CONTACT_DISTANCE", "default_qpos"]
+__all__ = ["run_episode", "Plant", "PlantOptions", "Truth", "SPAWN_HEIGHT", "SPAWN_CLEARANCE", "CONTACT_DISTANCE", "default_qpos"]
