@@ -126,13 +126,19 @@ def policy_source(policy):
 _PACK_FIELDS = (("M", (24, 24)), ("h", (24,)), ("J", (18, 24)), ("Jdqd", (18,)), ("foot_pos", (6, 3)),
                 ("q", (18,)), ("qd", (18,)), ("qvel", (24,)), ("base_rot", (3, 3)),
                 ("target", (18,)), ("kp", (18,)), ("kd", (18,)), ("contact", (6,)), ("friction", ()))
-_PACK_SLICES: dict = {}
-_o = 0
-for _k, _shape in _PACK_FIELDS:
-    _n = int(np.prod(_shape, dtype=int))
-    _PACK_SLICES[_k] = (slice(_o, _o + _n), _shape)
-    _o += _n
-PACK_SIZE = _o  # 1261
+
+
+def _pack_layout(fields):
+    """name -> (slice into the packed vector, shape), and the vector's size."""
+    slices, o = {}, 0
+    for k, shape in fields:
+        n = int(np.prod(shape, dtype=int))
+        slices[k] = (slice(o, o + n), shape)
+        o += n
+    return slices, o
+
+
+_PACK_SLICES, PACK_SIZE = _pack_layout(_PACK_FIELDS)  # PACK_SIZE 1198
 N_INFO = 4  # after the 18 torques: mu, status, iterations, fallback (as float32; exact small integers)
 _TERM_NAMES = tuple(k for k, _ in _PACK_FIELDS[:9])
 
