@@ -253,6 +253,16 @@ def test_learner_checkpoint_and_init_from(trainer, tiny_cfg, after_one, step, tm
         assert int(s2.iteration) == 2 and all(np.isfinite(float(v)) for k, v in m.items() if k.startswith("loss/"))
     with pytest.raises(checkpoint.CheckpointError, match="incompatible"):
         checkpoint.restore(lpath, trainer.abstract_state())  # env arrays missing: not a resume source
+    # --fresh-commands: the command range restarts at cmd_start, in the learner and in the envs
+    from wbcl_jax.rl.train import restart_commands
+
+    moved = learner.replace(curriculum={**learner.curriculum, "cmd_progress": np.float32(0.8)})
+    fresh = trainer.from_learner(restart_commands(moved, tiny_cfg.curriculum))
+    assert float(fresh.curriculum["cmd_progress"]) == tiny_cfg.curriculum.cmd_start != 0.8
+    np.testing.assert_allclose(fresh.env_state.info["cmd_progress"], tiny_cfg.curriculum.cmd_start)
+    np.testing.assert_allclose(fresh.curriculum["penalty_scale"], learner.curriculum["penalty_scale"])
+    kept = trainer.from_learner(moved)
+    np.testing.assert_allclose(kept.env_state.info["cmd_progress"], 0.8)
 
 
 # ---------------------------------------------------------------------------- config

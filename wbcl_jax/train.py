@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "iteration with fresh envs (full or learner-only checkpoint; --resume wins if OUT has one)")
     p.add_argument("--learner-out", default=None, metavar="DIR",
                    help="also write the final learner-only checkpoint (no per-env state, a few MB) to DIR")
+    p.add_argument("--fresh-commands", action="store_true",
+                   help="with --init-from: restart the command curriculum at curriculum.cmd_start instead of "
+                        "the checkpoint's range (moving a policy to another follower)")
     p.add_argument("--chunk-minutes", type=float, default=None,
                    help="stop cleanly with a checkpoint after this many minutes of wall time")
     p.add_argument("--checkpoint-every", type=int, default=None, help="iterations between checkpoints")
@@ -97,7 +100,7 @@ def main(argv=None) -> int:
     out = args.out or f"runs/{cfg.name}"
     status = run(cfg, out, resume=args.resume, chunk_minutes=args.chunk_minutes, progress=not args.no_progress,
                  devices=args.devices, tensorboard=not args.no_tensorboard, init_from=args.init_from,
-                 learner_out=args.learner_out)
+                 learner_out=args.learner_out, fresh_commands=args.fresh_commands)
     state = "finished" if status["finished"] else "stopped (chunk); rerun with --resume"
     print(f"{state}: iteration {status['iteration']}/{status['total_iterations']}, "
           f"{status['env_steps']} env steps, {status['env_steps_per_s']:.0f} env steps/s, "

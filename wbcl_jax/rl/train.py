@@ -353,6 +353,13 @@ class Trainer:
         return jax.eval_shape(lambda: self.init(shard=False))
 
 
+def restart_commands(learner: TrainState, curriculum) -> TrainState:
+    """``learner`` with its command curriculum back at ``curriculum.cmd_start`` (the rest kept)."""
+    cur = dict(learner.curriculum)
+    cur["cmd_progress"] = jnp.asarray(curriculum.cmd_start, jnp.float32)
+    return learner.replace(curriculum=cur)
+
+
 def host_metrics(metrics) -> dict[str, float]:
     return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
@@ -373,7 +380,7 @@ def get_trainer(cfg: TrainConfig, devices: int | None = None) -> Trainer:
 
 def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float | None = None,
         progress: bool = True, devices: int | None = None, tensorboard: bool = True,
-        init_from=None, learner_out=None) -> dict:
+        init_from=None, learner_out=None, fresh_commands: bool = False) -> dict:
     """Trains ``cfg`` into ``out_dir`` (checkpoints/, tb/, metrics.jsonl, status.json, config.json).
 
     With ``resume`` the latest checkpoint in ``out_dir/checkpoints`` is continued exactly. With
@@ -382,6 +389,10 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
     ``init_from`` (a checkpoint, full or learner-only; used when there is nothing to resume)
     continues learning from its parameters, optimisers, normaliser, curricula and iteration with
     fresh envs: the way to carry a run between machines when the per-env state is too big to move.
+    ``fresh_commands`` (with ``init_from``) restarts the command curriculum at
+    ``curriculum.cmd_start`` instead of the checkpoint's range: a policy moved to another follower
+    relearns at low speeds first, where tracking can pay, rather than at the full range, where
+    standing still is the safest answer.
     ``learner_out`` also writes the final state's learner part there (``Trainer.learner_state``).
     Returns the final status dict.
     """
@@ -409,8 +420,10 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
         src = resolve(init_from)
         learner_t = trainer.learner_state(trainer.abstract_state())
         learner, meta = checkpoint.restore(src, learner_t, allow_extra=True)
+        if fresh_commands:
+            learner = restart_commands(learner, cfg.curriculum)
         state = trainer.from_learner(learner)
-        resumed_from = f"{src} (learner; fresh envs)"
+        resumed_from = f"{src} (learner; fresh envs{'; commands from cmd_start' if fresh_commands else ''})"
         last = src
     else:
         if resume:
