@@ -195,6 +195,27 @@ def test_registry_builds_each_learned_method_and_checks_its_kind(ckpts):
     assert B.needs_checkpoint("e2e") and not B.needs_checkpoint("mpc_wbc")
 
 
+def test_follower_config_file_reaches_every_wbc_of_ours(ckpts, tmp_path):
+    """--follower-config: validated at start-up, applied under each WBC of ours, variants win."""
+    from wbcl_jax import baselines as B
+    from wbcl_jax.eval import __main__ as cli
+    from wbcl_jax.eval import experiments as E
+
+    f = tmp_path / "stiff.toml"
+    f.write_text("[follower_config]\nkp = 2000.0\nkd = 90.0\ntorque_cap = 20.0\n")
+    opts = cli.options(cli.build_parser().parse_args(["--follower-config", str(f), "--quick"]))
+    assert opts.wbc() == {"kp": 2000.0, "kd": 90.0, "torque_cap": 20.0}
+    assert opts.wbc({"kp": 500.0})["kp"] == 500.0 and E.EvalOptions().wbc() is None
+    c = B.make_controller("ours", ckpts["ours"], overrides=opts.wbc({"fixed_friction": 0.2}))
+    assert (c.config.kp, c.config.kd, c.config.torque_cap, c.config.fixed_friction) == (2000.0, 90.0, 20.0, 0.2)
+    assert B.make_controller("ours", ckpts["ours"], overrides=opts.wbc()).config.fixed_friction is None
+    bad = tmp_path / "bad.json"
+    for text, field in (('{"kp": -1.0}', "kp"), ('{"kpp": 1.0}', "kpp"), ("{", "parse")):
+        bad.write_text(text)
+        rc, _, err = _main(["--experiment", "rom", "--follower-config", str(bad), "--out", str(tmp_path / "o")])
+        assert rc == 2 and "--follower-config" in err and field in err, err
+
+
 def test_course_goals_from_the_terrain():
     from wbcl_jax.eval import experiments as E
 

@@ -52,9 +52,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/eval", help="output directory (default runs/eval)")
     p.add_argument("--quick", action="store_true",
                    help="smoke test: tiny durations, 1 trial; friction: T6 off and the estimate; rom: 15 deg")
+    p.add_argument("--follower-config", metavar="FILE",
+                   help="TOML/JSON of FollowerConfig fields (a deploy config's [follower_config] table, or a file "
+                        "with one) for every whole-body follower of ours; variants' own fields win")
     p.add_argument("--seed", type=int, default=0, help="trial perturbations (spawn offset and heading)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
+
+
+def wbc_overrides(path) -> tuple:
+    """The --follower-config file's fields, validated now (not hours into a run)."""
+    if path is None:
+        return ()
+    from wbcl_jax import robot as R
+    from wbcl_jax.deploy.config import follower_config_from_dict, read_file
+
+    try:
+        d = read_file(path)
+        d = d.get("follower_config", d)
+        follower_config_from_dict(d, spec=R.robot_spec(R.load_model("flat")))
+    except ValueError as e:
+        raise E.EvalError(f"--follower-config: {e}") from e
+    return tuple(d.items())
 
 
 def options(args) -> E.EvalOptions:
@@ -68,7 +87,7 @@ def options(args) -> E.EvalOptions:
         durations = E.dataclasses.replace(durations, settle=0.25 * args.duration)
     # --quick: one variant beside the default config each (every follower config is one more compile).
     quick = {"friction_mus": (), "rom_deg": (15.0,), "rom_no_t2": False} if args.quick else {}
-    return E.EvalOptions(checkpoints=parse_checkpoints(args.checkpoint),
+    return E.EvalOptions(checkpoints=parse_checkpoints(args.checkpoint), wbc_overrides=wbc_overrides(args.follower_config),
                          methods=tuple(args.methods) if args.methods else None, trials=trials, durations=durations,
                          seed=args.seed, progress=not args.no_progress, **quick)
 
@@ -88,6 +107,8 @@ def main(argv=None) -> int:
         written = []
         for name in names:
             res = E.RUNNERS[name](opts)
+            if opts.wbc_overrides:
+                res.notes.append(f"whole-body follower overrides ({args.follower_config}): {dict(opts.wbc_overrides)}")
             paths = report.write(res, pathlib.Path(args.out), argv=["python -m wbcl_jax.eval", *(argv or sys.argv[1:])])
             written.append((res, paths))
     except (E.EvalError, MissingCheckpoint) as e:

@@ -73,6 +73,15 @@ class EvalOptions:
     rom_deg: tuple[float, ...] = (40.0, 25.0, 15.0)
     rom_no_t2: bool = True  # the 'no T2' row
     metric: M.MetricConfig = M.DEFAULT
+    # FollowerConfig fields (as a deploy config's [follower_config]) under every whole-body follower
+    # of 'ours' (Table IV's ours, every friction / rom variant, followers' WBC); a variant's own
+    # fields win. Empty: DEPLOYMENT_CONFIG with the policy's training T4 gains.
+    wbc_overrides: tuple[tuple[str, Any], ...] = ()
+
+    def wbc(self, variant: dict | None = None) -> dict | None:
+        """The follower overrides of one WBC controller of ours: the file's, then the variant's."""
+        d = {**dict(self.wbc_overrides), **(variant or {})}
+        return d or None
 
     def checkpoint_for(self, method: str) -> str | None:
         for k, v in self.checkpoints:
@@ -243,7 +252,7 @@ def run_table(opts: EvalOptions) -> Result:
         for m in methods:
             ck = B.checkpoint_path(m, opts.checkpoint_for(m)) if B.needs_checkpoint(m) else None
             ckpts[m] = _ckpt_label(ck) if ck else "(model-based)"
-            ctrl = B.make_controller(m, ck)
+            ctrl = B.make_controller(m, ck, overrides=opts.wbc()) if m == "ours" else B.make_controller(m, ck)
             t_top = d.settle + 0.9 * (d.speed - d.settle)
             lin_log, lin = runner.run(ctrl, "flat", ramp_command((opts.top_linear, 0, 0), d.settle, t_top), d.speed,
                                       label=m, scenario="speed_linear", cfg=opts.metric)
@@ -316,7 +325,7 @@ def run_friction(opts: EvalOptions) -> Result:
     start = 0.5 * d.friction  # strides of the second half: steady walking
     try:
         for label, ov in variants:
-            ctrl = B.make_controller("ours", ck, overrides=ov, name=f"ours[{label}]")
+            ctrl = B.make_controller("ours", ck, overrides=opts.wbc(ov), name=f"ours[{label}]")
             log, rec = runner.run(ctrl, "low_friction", step_command((opts.walk_speed, 0, 0), d.settle), d.friction,
                                   label=label, scenario="low_friction", cfg=opts.metric)
             s_all = M.strides(log, opts.metric, start_s=start)
@@ -368,7 +377,7 @@ def run_rom(opts: EvalOptions) -> Result:
     mech = spec.joint_range[j]
     try:
         for label, ov, lim in variants:
-            ctrl = B.make_controller("ours", ck, overrides=ov, name=f"ours[{label}]")
+            ctrl = B.make_controller("ours", ck, overrides=opts.wbc(ov), name=f"ours[{label}]")
             log, rec = runner.run(ctrl, "flat", step_command((opts.walk_speed, 0, 0), d.settle), d.rom,
                                   label=label, scenario="rom", cfg=opts.metric)
             q = log.q[:, j]
@@ -410,7 +419,8 @@ def run_followers(opts: EvalOptions) -> Result:
     steady = 0.5 * d.followers
     try:
         for label in ("pd", "wbc"):
-            ctrl = B.make_controller("ours", ck, follower=label, name=f"ours[{label}]")
+            extra = {"overrides": opts.wbc()} if label == "wbc" else {}
+            ctrl = B.make_controller("ours", ck, follower=label, name=f"ours[{label}]", **extra)
             log, rec = runner.run(ctrl, "low_friction", step_command((opts.walk_speed, 0, 0), d.settle), d.followers,
                                   label=label, scenario="low_friction", cfg=opts.metric)
             row = {"follower": label, "rise_time_s": M.rise_time(log, opts.metric, t0=d.settle, target=opts.walk_speed),
