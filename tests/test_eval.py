@@ -209,6 +209,12 @@ def test_follower_config_file_reaches_every_wbc_of_ours(ckpts, tmp_path):
     c = B.make_controller("ours", ckpts["ours"], overrides=opts.wbc({"fixed_friction": 0.2}))
     assert (c.config.kp, c.config.kd, c.config.torque_cap, c.config.fixed_friction) == (2000.0, 90.0, 20.0, 0.2)
     assert B.make_controller("ours", ckpts["ours"], overrides=opts.wbc()).config.fixed_friction is None
+    # the model-based baseline takes the constraint fields only (its own T4 gains)
+    from wbcl_jax.baselines.mpc_wbc import MPCWBCConfig
+
+    fc = opts.mpc_wbc()["follower"]
+    assert fc.torque_cap == 20.0 and fc.control_dt == 0.002 and fc.kp == MPCWBCConfig().follower.kp != 2000.0
+    assert E.dataclasses.replace(opts, wbc_overrides=(("kp", 1.0),)).mpc_wbc() == {}
     bad = tmp_path / "bad.json"
     for text, field in (('{"kp": -1.0}', "kp"), ('{"kpp": 1.0}', "kpp"), ("{", "parse")):
         bad.write_text(text)

@@ -56,6 +56,10 @@ FULL = Durations()
 QUICK = Durations(settle=0.1, speed=0.6, slope=0.4, stairs=0.4, friction=0.6, rom=0.4, followers=0.6)
 
 
+# Follower fields of --follower-config that are constraints, shared with the model-based baseline.
+SHARED_CONSTRAINTS = ("torque_cap", "joint_range", "velocity_limit", "use_velocity_limit")
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalOptions:
     checkpoints: tuple[tuple[str, str], ...] = ()  # (method or 'policy', dir) given on the command line
@@ -82,6 +86,19 @@ class EvalOptions:
         """The follower overrides of one WBC controller of ours: the file's, then the variant's."""
         d = {**dict(self.wbc_overrides), **(variant or {})}
         return d or None
+
+    def mpc_wbc(self) -> dict:
+        """MPCWBCController overrides: the constraint fields of ``wbc_overrides`` on its follower
+        (the model-based baseline has "the same constraints as ours"; T4 gains, stack and friction
+        stay its own)."""
+        d = {k: v for k, v in self.wbc_overrides if k in SHARED_CONSTRAINTS}
+        if not d:
+            return {}
+        from wbcl_jax.baselines.mpc_wbc import MPCWBCConfig
+        from wbcl_jax.deploy.config import follower_config_from_dict
+
+        base = MPCWBCConfig().follower
+        return {"follower": follower_config_from_dict(d, base.control_dt, base=base)}
 
     def checkpoint_for(self, method: str) -> str | None:
         for k, v in self.checkpoints:
@@ -252,7 +269,8 @@ def run_table(opts: EvalOptions) -> Result:
         for m in methods:
             ck = B.checkpoint_path(m, opts.checkpoint_for(m)) if B.needs_checkpoint(m) else None
             ckpts[m] = _ckpt_label(ck) if ck else "(model-based)"
-            ctrl = B.make_controller(m, ck, overrides=opts.wbc()) if m == "ours" else B.make_controller(m, ck)
+            kw = {"overrides": opts.wbc()} if m == "ours" else opts.mpc_wbc() if m == "mpc_wbc" else {}
+            ctrl = B.make_controller(m, ck, **kw)
             t_top = d.settle + 0.9 * (d.speed - d.settle)
             lin_log, lin = runner.run(ctrl, "flat", ramp_command((opts.top_linear, 0, 0), d.settle, t_top), d.speed,
                                       label=m, scenario="speed_linear", cfg=opts.metric)
