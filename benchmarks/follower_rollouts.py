@@ -8,7 +8,7 @@
 
 ``stand``: 16 envs, 60 policy steps, Gaussian actions of ``--action-std`` (policy units), every
 randomisation on unless ``--no-randomization``; prints terminations and the final trunk heights.
-``policy``: 32 envs, 100 steps, the deterministic student at a fixed 0.5 m/s command; prints
+``policy``: 32 envs, 100 steps, the deterministic student at a fixed forward command (``--command``, 0.5 m/s); prints
 terminations, velocity error, active-set iterations per solve and the share answered by the fast path.
 ``--follower pd`` (or ``--kp 0`` in ``policy``) uses the PD follower.
 """
@@ -59,13 +59,13 @@ def policy(a):
     from wbcl_jax.rl.policy import Policy
 
     pol = Policy.from_checkpoint(a.checkpoint)
-    cfg = replace(pol.cfg.env_config(), commands={"fixed": (0.5, 0.0, 0.0)})
+    cfg = replace(pol.cfg.env_config(), commands={"fixed": (a.command, 0.0, 0.0)})
     env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", kp=a.kp, kd=a.kd,
                                             horizon_periods=a.horizon_periods))
     t0 = time.time()
     m = viz.rollout(env, 100, num_envs=32, act_fn=viz.policy_act_fn(pol)).metrics
     it = m["follower_iterations"]
-    print(f"{a.checkpoint} kp {a.kp} kd {a.kd} T2 horizon {a.horizon_periods} periods: terminations {m['terminated'].sum():.0f}, "
+    print(f"{a.checkpoint} command {a.command} m/s, kp {a.kp} kd {a.kd} T2 horizon {a.horizon_periods} periods: terminations {m['terminated'].sum():.0f}, "
           f"velocity error (2nd half) {m['lin_vel_error'][50:].mean():.3f} m/s, iterations mean {it.mean():.2f} "
           f"p90 {np.percentile(it, 90):.0f} max {it.max():.0f}, fast path {np.mean(it == 0):.2f}, "
           f"mean max torque {m['max_torque'].mean():.1f} N m, {time.time() - t0:.0f} s")
@@ -86,6 +86,7 @@ def main(argv=None):
     q.add_argument("--checkpoint", required=True)
     q.add_argument("--kp", type=float, default=TRAINING_CONFIG.kp, help="T4 gain [1/s^2]; 0: PD follower")
     q.add_argument("--kd", type=float, default=TRAINING_CONFIG.kd)
+    q.add_argument("--command", type=float, default=0.5, help="forward velocity command [m/s]")
     q.add_argument("--horizon-periods", type=int, default=TRAINING_CONFIG.horizon_periods,
                    help="T2's deceleration horizon in follower periods (flat_stiff.json: 1)")
     a = p.parse_args(argv)
