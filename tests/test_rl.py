@@ -276,6 +276,15 @@ def test_config_unknown_key_is_an_error(tmp_path):
         config_lib.from_dict(dict(TINY, env={"bogus": 1}))
 
 
+def test_fresh_commands_needs_init_from(tmp_path, capsys):
+    from wbcl_jax import train as cli
+
+    f = tmp_path / "tiny.json"
+    f.write_text(json.dumps(TINY))
+    assert cli.main(["--config", str(f), "--fresh-commands", "--print-config"]) == 2
+    assert "--init-from" in capsys.readouterr().err
+
+
 def test_training_follower_overrides():
     cfg = config_lib.override(config_lib.from_dict(TINY), **{"wbc.max_iter": 5, "wbc.fast_path": False})
     fc = cfg.follower_config()

@@ -87,6 +87,10 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.fresh_commands and not args.init_from:
+        print("error: --fresh-commands needs --init-from (it restarts the command range of the policy loaded there)",
+              file=sys.stderr)
+        return 2
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=1, default=str))
         return 0

@@ -110,7 +110,7 @@ def main(argv=None) -> int:
             if opts.wbc_overrides:
                 shared = [k for k, _ in opts.wbc_overrides if k in E.SHARED_CONSTRAINTS]
                 res.notes.append(f"whole-body follower overrides ({args.follower_config}): {dict(opts.wbc_overrides)}"
-                                 + (f"; mpc_wbc's follower takes {shared}" if shared and name == "table" else ""))
+                                 + (f"; mpc_wbc's follower takes {shared}" if shared and "mpc_wbc" in res.checkpoints else ""))
             paths = report.write(res, pathlib.Path(args.out), argv=["python -m wbcl_jax.eval", *(argv or sys.argv[1:])])
             written.append((res, paths))
     except (E.EvalError, MissingCheckpoint) as e:

@@ -414,6 +414,8 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
         state, meta = checkpoint.restore(last, template)
         state = trainer.shard(state)
         resumed_from = str(last)
+        if fresh_commands:
+            print(f"--fresh-commands: ignored, resuming {last} exactly", file=sys.stderr)
     elif init_from is not None:
         from wbcl_jax.rl.policy import resolve
 
