@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -178,7 +179,7 @@ def test_unnamed_methods_without_checkpoints_are_skipped(ckpts, tmp_path, monkey
     assert run[:1] == ["ours"] and "e2e" not in run and "rma" not in run
     assert any("'e2e'" in s and str(tmp_path / "checkpoints/e2e") in s for s in skipped)
     with pytest.raises(E.EvalError, match="'e2e'"):
-        E.resolve_methods(E.dataclasses.replace(opts, methods=("ours", "e2e")))
+        E.resolve_methods(dataclasses.replace(opts, methods=("ours", "e2e")))
 
 
 def test_registry_builds_each_learned_method_and_checks_its_kind(ckpts):
@@ -214,7 +215,7 @@ def test_follower_config_file_reaches_every_wbc_of_ours(ckpts, tmp_path):
 
     fc = opts.mpc_wbc()["follower"]
     assert fc.torque_cap == 20.0 and fc.control_dt == 0.002 and fc.kp == MPCWBCConfig().follower.kp != 2000.0
-    assert E.dataclasses.replace(opts, wbc_overrides=(("kp", 1.0),)).mpc_wbc() == {}
+    assert dataclasses.replace(opts, wbc_overrides=(("kp", 1.0),)).mpc_wbc() == {}
     bad = tmp_path / "bad.json"
     for text, field in (('{"kp": -1.0}', "kp"), ('{"kpp": 1.0}', "kpp"), ("{", "parse")):
         bad.write_text(text)
