@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from .active_set import STATUS_OK, LevelParams, solve_level
-from .fast import equality_cascade
+from .fast import equality_cascade, guessed_cascade
 from .linalg import append_rows
 from .task import Task
 
@@ -116,7 +116,8 @@ def _warm_masks(warm_start, tasks, mi):
 
 def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = None,
           tol: Optional[float] = None, reg: Optional[float] = None, rank_tol: Optional[float] = None,
-          min_norm: bool = True, fast_path: bool = False, compact=0.25) -> HQPResult:
+          min_norm: bool = True, fast_path: bool = False, compact=0.25,
+          fast_iters: int = 0) -> HQPResult:
     """Solve the hierarchy ``tasks`` (highest priority first). Pure; shapes fixed at trace time;
     works under ``jit``/``vmap``; the dtype follows the inputs.
 
@@ -129,7 +130,9 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     fails (per problem unbatched, per batch under ``vmap``). Needs ``min_norm``. ``compact`` (a
     fraction or a tuple of them): under ``vmap``, if at most that fraction of the batch needs the
     full solver, it runs on those alone, gathered into a sub-batch of that size (the smallest
-    that fits).
+    that fits). ``fast_iters``: where the equality cascade's check fails, try that many
+    primal-dual active-set steps per level with their KKT check (``fast.guessed_cascade``, exact
+    where it answers, binding rows included) before the active-set cascade; 0: skip.
     """
     tasks = list(tasks)
     if not tasks:
@@ -169,7 +172,8 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
                                min_norm=min_norm, has_warm=warm is not None)
     args = (A, b, em, D, f, im, wa, wv, wr)
     if fast_path and min_norm:
-        solver = _fast_or_full(core_u, core_b, rank_tol, tuple(t.neq for t in tasks), compact)
+        solver = _fast_or_full(core_u, core_b, rank_tol, tuple(t.neq for t in tasks), compact,
+                               params, int(fast_iters))
     else:
         solver = _by_batching(core_u, core_b)
     x, iters, final_it, status, lstat, rank, working = solver(*args)
@@ -205,7 +209,7 @@ def _by_batching(core_u, core_b):
     return run
 
 
-def _fast_or_full(core_u, core_b, rank_tol, neqs, compact):
+def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_iters=0):
     """``core``'s signature and outputs (``core_u`` unbatched, ``core_b`` under ``vmap``, see
     ``_by_batching``), trying the checked equality cascade (``fast.py``) first.
 
@@ -225,16 +229,39 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact):
         zeros[5] = rank.astype(shapes[5].dtype)
         return tuple(zeros), ok
 
+    def guessed(A, b, em, D, f, im, wa, wv, wr):
+        x, ok, rank, working, _ = guessed_cascade(A, b, D, f, im, rank_tol, params, fast_iters,
+                                                  (wr, wv), neqs)
+        shapes = jax.eval_shape(core_b, A, b, em, D, f, im, wa, wv, wr)
+        out = [jnp.zeros(s.shape, s.dtype) for s in shapes]
+        out[0] = x.astype(shapes[0].dtype)
+        out[5] = rank.astype(shapes[5].dtype)
+        out[6] = working.astype(shapes[6].dtype)
+        return tuple(out), ok
+
+    def pick(ok, a, b):
+        return tuple(jnp.where(ok.reshape(ok.shape + (1,) * (r.ndim - ok.ndim)), r, c) for r, c in zip(a, b))
+
     @jax.custom_batching.custom_vmap
     def fast_or_full(A, b, em, D, f, im, wa, wv, wr):
         args = (A, b, em, D, f, im, wa, wv, wr)
         res, ok = fast(*args)
+        if fast_iters:
+            def second():
+                res2, ok2 = guessed(*args)
+                return jax.lax.cond(ok2, lambda: res2, lambda: core_u(*args))
+            return jax.lax.cond(ok, lambda: res, second)
         return jax.lax.cond(ok, lambda: res, lambda: core_u(*args))
 
     @fast_or_full.def_vmap
     def _rule(axis_size, in_batched, *args):
         args = _broadcast_args(axis_size, in_batched, args)
         res, ok = jax.vmap(fast)(*args)
+        if fast_iters:
+            def with_guess():
+                res2, ok2 = jax.vmap(guessed)(*args)
+                return pick(ok, res, res2), ok | ok2
+            res, ok = jax.lax.cond(jnp.all(ok), lambda: (res, ok), with_guess)
 
         def with_full():
             full = jax.vmap(core_b)(*args)
