@@ -14,7 +14,7 @@ A = A * em[..., None]; b = b * em; D = D * im[..., None]; f = f * im
 params, rank_tol = default_params(jnp.float64, SMALL[1])
 mode = sys.argv[1]
 if mode == "g":
-    fn = jax.jit(jax.vmap(lambda A, b, D, f, im: F.guessed_cascade(A, b, D, f, im, rank_tol, params, 3)[:2]))
+    fn = jax.jit(jax.vmap(lambda A, b, D, f, im: F.guessed_cascade(A, b, D, f, im, rank_tol, params, int(sys.argv[2]) if len(sys.argv) > 2 else 3)[:2]))
 else:
     fn = jax.jit(jax.vmap(lambda A, b, D, f, im: F.equality_cascade(A, b, D, f, im, rank_tol)[:2]))
 for i in range(60):
