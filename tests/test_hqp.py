@@ -100,16 +100,16 @@ def make_set(seed, n, cfg):
 
 # ----------------------------------------------------------------------------- batched solve
 
-def _one(A, b, D, f, em, im, warm=None, fast=False):
+def _one(A, b, D, f, em, im, warm=None, fast=False, fast_iters=0):
     tasks = [Task(A[k], b[k], D[k], f[k], em[k], im[k]) for k in range(A.shape[0])]
-    return solve(tasks, warm_start=warm, fast_path=fast)
+    return solve(tasks, warm_start=warm, fast_path=fast, fast_iters=fast_iters)
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(warm: bool, dtype: str, fast: bool = False):
+def _batched(warm: bool, dtype: str, fast: bool = False, fast_iters: int = 0):
     del dtype  # part of the cache key: one compiled function per precision
     if fast:
-        return jax.jit(jax.vmap(functools.partial(_one, fast=True)))
+        return jax.jit(jax.vmap(functools.partial(_one, fast=True, fast_iters=fast_iters)))
     if warm:
         def warm_one(A, b, D, f, em, im, wa, wv):
             ws = HQPWarmStart(tuple(wa[k] for k in range(wa.shape[0])), tuple(wv[k] for k in range(wv.shape[0])))
@@ -118,7 +118,7 @@ def _batched(warm: bool, dtype: str, fast: bool = False):
     return jax.jit(jax.vmap(_one))
 
 
-def solve_batch(padded, dtype, warm=None, fast=False):
+def solve_batch(padded, dtype, warm=None, fast=False, fast_iters=0):
     """padded: list of pad() tuples. warm: None or (wa, wv) arrays (n, NL, NI). Returns numpy pytree.
     Chunks are small for the big shape: under vmap a while_loop runs as long as its slowest member."""
     npdt = np.float64 if dtype == "f64" else np.float32
@@ -133,7 +133,7 @@ def solve_batch(padded, dtype, warm=None, fast=False):
             args = [np.stack([padded[i][j] for i in idx]) for j in range(6)]
             args = [a.astype(npdt) if a.dtype != bool else a for a in args]
             if warm is None:
-                r = _batched(False, dtype, fast)(*args)
+                r = _batched(False, dtype, fast, fast_iters)(*args)
             else:
                 wa = np.stack([warm[0][i] for i in idx]); wv = np.stack([warm[1][i] for i in idx])
                 r = _batched(True, dtype)(*args, wa, wv)
@@ -313,6 +313,31 @@ def test_fast_path_exact_where_it_answers(padded, results_f64, results_f32, dtyp
                 ri = one(*[jnp.asarray(a) for a in probs[i]])
                 np.testing.assert_allclose(np.asarray(ri.x), r.x[i], rtol=1e-9, atol=1e-9)
                 assert (int(np.sum(ri.iterations)) == 0) == bool(answered[i])
+
+
+@pytest.mark.parametrize("dtype", ["f64", "f32"])
+def test_pdas_fast_path_exact_where_it_answers(padded, results_f64, results_f32, dtype):
+    """With ``fast_iters`` the primal-dual guess (``fast.guessed_cascade``) also answers problems
+    whose inequalities bind, and every answer, from whichever path, equals the active-set
+    solver's. Several calls of one compiled batch: the float64 program once hung XLA's CPU
+    runtime on its second call (see ``wbcl_jax/_xla_cpu.py``)."""
+    n = 160 if dtype == "f64" else 80
+    probs = padded["small"][:n]
+    ref = (results_f64 if dtype == "f64" else results_f32)["small"]
+    eq_only = solve_batch(probs, dtype, fast=True)
+    r = solve_batch(probs, dtype, fast=True, fast_iters=3)
+    answered = lambda r: (r.iterations.sum(axis=1) == 0) & (r.final_iterations == 0)
+    tight = np.array([_tight(p, ref.x[i]) for i, p in enumerate(probs)])
+    # The guess answers a good share of the problems with a binding row, which the equality
+    # cascade never answers (random stacks: about half of them on the CPU checks).
+    assert (answered(r) & tight).sum() >= tight.sum() // 4, ((answered(r) & tight).sum(), tight.sum())
+    assert np.all(answered(r) >= answered(eq_only))
+    tol = 1e-8 if dtype == "f64" else 2e-3
+    scale = 1 + np.abs(ref.x[:n]).max(axis=1)
+    np.testing.assert_array_less(np.abs(r.x - ref.x[:n]).max(axis=1) / scale, tol)
+    for k in range(SMALL[0]):
+        wscale = 1 + np.abs(ref.w[k][:n]).max(axis=1)
+        np.testing.assert_array_less(np.abs(r.w[k] - ref.w[k][:n]).max(axis=1) / wscale, tol)
 
 
 def test_fast_path_compacted_batch_equals_loop(padded, results_f64):

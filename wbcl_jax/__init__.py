@@ -5,3 +5,7 @@ Blocks mirror the paper's diagram: ``rl`` (teacher/student/estimator), ``followe
 """
 
 __version__ = "0.1.0"
+
+from . import _xla_cpu
+
+_xla_cpu.apply()   # before any compile: see _xla_cpu.py
