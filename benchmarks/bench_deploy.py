@@ -92,6 +92,8 @@ def main(argv=None):
     ap.add_argument("--threads", choices=("one", "default"), default="one", help="XLA CPU threads")
     ap.add_argument("--cpu", type=int, metavar="N", help="pin the process to CPU core N (set before jax starts)")
     ap.add_argument("--out", help="write the results as JSON")
+    ap.add_argument("--follower-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a deployment FollowerConfig override (VALUE as JSON), e.g. fast_iters=3; repeatable")
     a = ap.parse_args(argv)
 
     policy = make_policy(a.checkpoint)
@@ -101,7 +103,9 @@ def main(argv=None):
            "cpu_affinity": sorted(os.sched_getaffinity(0)), "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
     t0 = time.perf_counter()
-    wbc = PolicyController(policy, "wbc")
+    overrides = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.follower_set)} or None
+    res["follower_overrides"] = overrides
+    wbc = PolicyController(policy, "wbc", overrides=overrides)
     log_w = run_episode(wbc, "flat", cmd, 0.02)  # warm-up: compiles (in reset) and a few ticks
     res["wbc_compile_and_warmup_s"] = time.perf_counter() - t0
     log_w = run_episode(wbc, "flat", cmd, a.seconds)

@@ -111,6 +111,10 @@ def test_config_validation_errors(robot, tmp_path):
     with pytest.raises(ValueError, match="compact"):
         config_from_dict({"compact": [0.25, 1.5]})
     assert config_from_dict({"compact": [0.5]}).compact == (0.5,)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="fast_iters"):
+            config_from_dict({"fast_iters": bad})
+    assert config_from_dict({"fast_iters": 3.0}).fast_iters == 3
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"friction": 0.3}))
     with pytest.raises(ValueError, match="'friction'"):

@@ -1,3 +1,9 @@
+"""Repro of the XLA CPU deadlock (jaxlib 0.10.2) that wbcl_jax/_xla_cpu.py works around.
+
+    XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=true python benchmarks/wip/pdas_deadlock_repro.py g 1
+hangs on the second call (faulthandler dumps the threads after 120 s); without that setting
+(wbcl_jax then turns the scheduler off at import) it runs all 60 calls.
+"""
 import sys, functools, time, faulthandler
 faulthandler.dump_traceback_later(120, exit=True)
 sys.path.insert(0, "tests")

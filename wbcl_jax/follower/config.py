@@ -83,6 +83,10 @@ class FollowerConfig:
     # solved, as a sub-batch of that size (H100, 4096 envs: full solve 65 ms on the whole batch,
     # 27 ms for fast path + a quarter-batch full solve). Each entry compiles one more solver copy.
     compact: tuple[float, ...] = (0.25, 0.5)
+    # Where the equality cascade's check fails, this many primal-dual active-set steps per level,
+    # checked against each level's KKT conditions (hqp.fast.guessed_cascade: exact where it
+    # answers, binding torque and joint limits included) before the active-set solve; 0: off.
+    fast_iters: int = 0
     # Joint impedance around the solve's own predicted motion while its torque is held between
     # solves (the env's physics substeps): tau_k = tau + hold_kp (q_pred - q) + hold_kd (qd_pred - qd),
     # q_pred/qd_pred integrated from the solve's state and joint accelerations, clipped to the torque
@@ -161,6 +165,8 @@ def _validate(c: FollowerConfig, spec: RobotSpec | None):
         _err("soil", f"unknown soil preset {c.soil!r}; known: {sorted(SOILS)}")
     if c.max_iter is not None and c.max_iter < 1:
         _err("max_iter", f"must be >= 1, got {c.max_iter}")
+    if not isinstance(c.fast_iters, int) or isinstance(c.fast_iters, bool) or c.fast_iters < 0:
+        _err("fast_iters", f"must be an integer >= 0, got {c.fast_iters!r}")
     if not isinstance(c.compact, tuple) or not all(isinstance(v, (int, float)) and 0 < v < 1 for v in c.compact):
         _err("compact", f"must be a list of fractions in (0, 1), got {c.compact!r}")
     names = set()
@@ -202,6 +208,9 @@ def velocity_limits(c: FollowerConfig, spec: RobotSpec) -> np.ndarray:
     return np.full(18, c.velocity_limit) if c.velocity_limit is not None else np.array(spec.velocity_limit, float)
 
 
+INT_FIELDS = ("horizon_periods", "max_iter", "fast_iters")
+
+
 def config_from_dict(d: Mapping[str, Any], base: FollowerConfig = TRAINING_CONFIG,
                      spec: RobotSpec | None = None) -> FollowerConfig:
     """Overrides ``base`` with ``d``; lists become tuples; ``joint_range`` may be a mapping."""
@@ -226,9 +235,9 @@ def config_from_dict(d: Mapping[str, Any], base: FollowerConfig = TRAINING_CONFI
                 v = tuple(items)
             else:
                 v = tuple(tuple(e) for e in v)
-        elif k in ("horizon_periods", "max_iter") and isinstance(v, float) and v.is_integer():
+        elif k in INT_FIELDS and isinstance(v, float) and v.is_integer():
             v = int(v)
-        elif isinstance(v, int) and not isinstance(v, bool) and k not in ("horizon_periods", "max_iter"):
+        elif isinstance(v, int) and not isinstance(v, bool) and k not in INT_FIELDS:
             v = float(v)
         kw[k] = v
     c = dataclasses.replace(base, **kw)

@@ -1,0 +1,57 @@
+"""The XLA CPU work-around (wbcl_jax/_xla_cpu.py): when it adds its flag, and when it must not."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from wbcl_jax import _xla_cpu
+
+
+def test_import_set_the_flag_in_this_process():
+    # conftest imports jax but starts no backend before wbcl_jax is imported.
+    if _xla_cpu._jaxlib_version() in _xla_cpu.KNOWN_VERSIONS:
+        assert _xla_cpu.FLAG in os.environ.get("XLA_FLAGS", "").split()
+
+
+@pytest.fixture
+def fresh(monkeypatch):
+    """apply() as in a process whose backends have not started, on a known jaxlib."""
+    from jax._src import xla_bridge
+
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+    monkeypatch.setattr(_xla_cpu, "_jaxlib_version", lambda: _xla_cpu.KNOWN_VERSIONS[0])
+    return monkeypatch
+
+
+def test_adds_flag_and_keeps_other_flags(fresh):
+    fresh.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    assert _xla_cpu.apply()
+    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_multi_thread_eigen=false", _xla_cpu.FLAG]
+    assert _xla_cpu.apply()                                  # idempotent
+    assert os.environ["XLA_FLAGS"].count(_xla_cpu.FLAG_NAME) == 1
+
+
+def test_users_own_setting_stands(fresh):
+    fresh.setenv("XLA_FLAGS", f"--{_xla_cpu.FLAG_NAME}=true")
+    assert not _xla_cpu.apply()
+    assert os.environ["XLA_FLAGS"] == f"--{_xla_cpu.FLAG_NAME}=true"
+
+
+def test_unknown_jaxlib_gets_no_flag(fresh):
+    # An unknown name in XLA_FLAGS aborts the process: only versions known to have the flag get it.
+    fresh.setattr(_xla_cpu, "_jaxlib_version", lambda: (9, 99))
+    fresh.delenv("XLA_FLAGS", raising=False)
+    assert not _xla_cpu.apply()
+    assert "XLA_FLAGS" not in os.environ
+
+
+def test_started_backend_warns_instead(fresh):
+    from jax._src import xla_bridge
+
+    fresh.setattr(xla_bridge, "backends_are_initialized", lambda: True)
+    fresh.delenv("XLA_FLAGS", raising=False)
+    with pytest.warns(RuntimeWarning, match="could not be set"):
+        assert not _xla_cpu.apply()
+    assert "XLA_FLAGS" not in os.environ
