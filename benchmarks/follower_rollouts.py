@@ -62,12 +62,12 @@ def policy(a):
     cfg = replace(pol.cfg.env_config(), commands={"fixed": (a.command, 0.0, 0.0)})
     env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", kp=a.kp, kd=a.kd,
                                             horizon_periods=a.horizon_periods,
-                                            fast_iters=a.fast_iters))
+                                            fast_iters=a.fast_iters, warm_start=a.warm_start))
     t0 = time.time()
     m = viz.rollout(env, 100, num_envs=32, act_fn=viz.policy_act_fn(pol)).metrics
     it = m["follower_iterations"]
     print(f"{a.checkpoint} command {a.command} m/s, kp {a.kp} kd {a.kd} T2 horizon {a.horizon_periods} periods, "
-          f"fast_iters {a.fast_iters}: terminations {m['terminated'].sum():.0f}, "
+          f"fast_iters {a.fast_iters}, warm start {a.warm_start}: terminations {m['terminated'].sum():.0f}, "
           f"velocity error (2nd half) {m['lin_vel_error'][50:].mean():.3f} m/s, iterations mean {it.mean():.2f} "
           f"p90 {np.percentile(it, 90):.0f} max {it.max():.0f}, fast path {np.mean(it == 0):.2f}, "
           f"mean max torque {m['max_torque'].mean():.1f} N m, {time.time() - t0:.0f} s")
@@ -93,6 +93,8 @@ def main(argv=None):
                    help="T2's deceleration horizon in follower periods (flat_stiff.json: 1)")
     q.add_argument("--fast-iters", type=int, default=TRAINING_CONFIG.fast_iters,
                    help="FollowerConfig.fast_iters: primal-dual guess steps per level (0: off)")
+    q.add_argument("--warm-start", action="store_true",
+                   help="FollowerConfig.warm_start: carry the working sets from one solve to the next")
     a = p.parse_args(argv)
     (stand if a.mode == "stand" else policy)(a)
 
