@@ -25,4 +25,4 @@ else:
     fn = jax.jit(jax.vmap(lambda A, b, D, f, im: F.equality_cascade(A, b, D, f, im, rank_tol)[:2]))
 for i in range(60):
     r = jax.block_until_ready(fn(A, b, D, f, im))
-print("ok 30 runs", int(np.sum(r[1])))
+print("ok: 60 calls, answered", int(np.sum(r[1])))

@@ -40,34 +40,18 @@ def equality_cascade(A, b, D, f, im, rank_tol: float, neqs=None):
     ``neqs`` (static, per level): the real equality-row counts; levels with none are skipped."""
     L, me, nx = A.shape
     dtype = A.dtype
-    feas_tol, stat_tol, rank_floor = check_tolerances(dtype)
-    eps = jnp.finfo(dtype).eps
-    thr = max(rank_tol * rank_tol, 100.0 * float(eps), rank_floor)
+    feas_tol, stat_tol, _ = check_tolerances(dtype)
     x = jnp.zeros(nx, dtype)
     N = jnp.eye(nx, dtype=dtype)
     Ns = []
     rank = jnp.zeros((), jnp.int32)
-    def independent(W, N):
-        # Rows the held equalities imply (no component left in their null space) cannot be
-        # held: their Gram pivot would be rounding, and the projector built on it garbage.
-        return W & (jnp.linalg.norm(G @ N, axis=-1) > max(rank_tol, 1e3 * float(jnp.finfo(dtype).eps)))
-
     eq_levels = [k for k in range(L) if neqs is None or neqs[k] > 0]
-    records = []
     for k in range(L):  # static, L <= a handful
         Ak, bk = A[k], b[k]
         Ns.append(N)
         if k not in eq_levels:
             continue
-        B = Ak @ N                                          # (me, nx), rows in the free space
-        lam, V = jnp.linalg.eigh(B @ B.T)
-        # Relative to the rows' own scale before projection (as Gram-Schmidt's per-row test), not
-        # to lam's maximum: a level fixed entirely by the levels above has only rounding left.
-        scale = jnp.max(jnp.sum(Ak * Ak, axis=-1))
-        keep = lam > thr * jnp.maximum(scale, jnp.finfo(dtype).tiny)
-        inv = jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)
-        # pinv(B) = B^T V diag(inv) V^T; N B^T = B^T since N is the projector B was formed with.
-        P = B.T @ (V * inv) @ V.T                           # (nx, me)
+        P, B, keep = _row_pinv(N, Ak, rank_tol, dtype)
         for _ in range(2):  # the second sweep refines x against the rounding of the first
             x = x + P @ (bk - Ak @ x)
         N = N - P @ B
@@ -94,21 +78,28 @@ def equality_cascade(A, b, D, f, im, rank_tol: float, neqs=None):
     return x, ok, rank
 
 
-SWEEPS = 2
-
-
-def _project_out(N, Ak, rank_tol, dtype):
-    """Projector update of the equality cascade: ``N`` minus the span of ``Ak N`` (eigh of the
-    projected Gram matrix, rank relative to the rows' scale before projection)."""
-    eps = jnp.finfo(dtype).eps
+def _row_pinv(N, Ak, rank_tol, dtype):
+    """``(P, B, keep)``: ``B = Ak N`` (the rows in the free space), ``P = pinv(B)`` from one
+    ``eigh`` of ``B B^T``, ``keep`` the eigen-directions held as independent."""
     _, _, rank_floor = check_tolerances(dtype)
-    thr = max(rank_tol * rank_tol, 100.0 * float(eps), rank_floor)
-    B = Ak @ N
+    thr = max(rank_tol * rank_tol, 100.0 * float(jnp.finfo(dtype).eps), rank_floor)
+    B = Ak @ N                                              # (me, nx)
     lam, V = jnp.linalg.eigh(B @ B.T)
+    # Relative to the rows' own scale before projection (as Gram-Schmidt's per-row test), not
+    # to lam's maximum: a level fixed entirely by the levels above has only rounding left.
     scale = jnp.max(jnp.sum(Ak * Ak, axis=-1))
     keep = lam > thr * jnp.maximum(scale, jnp.finfo(dtype).tiny)
     inv = jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)
-    P = B.T @ (V * inv) @ V.T
+    # pinv(B) = B^T V diag(inv) V^T; N B^T = B^T since N is the projector B was formed with.
+    return B.T @ (V * inv) @ V.T, B, keep                  # P: (nx, me)
+
+
+SWEEPS = 2  # refinement sweeps of each primal-dual step (eqp_solve)
+
+
+def _project_out(N, Ak, rank_tol, dtype):
+    """Projector update of the equality cascade: ``N`` minus the span of ``Ak N``."""
+    P, B, keep = _row_pinv(N, Ak, rank_tol, dtype)
     N = N - P @ B
     return 0.5 * (N + N.T), jnp.sum(keep).astype(jnp.int32)
 
@@ -160,7 +151,6 @@ def guessed_cascade(A, b, D, f, im, rank_tol: float, params, iters: int, guess=N
     def pdas(x, N, W, S, M, t, hmask, eps, n_own):
         """``iters`` PDAS steps on min 1/2 |M x - t|^2 (first ``M.shape[0] - n_own`` rows always,
         the last ``n_own`` only where S) s.t. x in x + null(N's complement), G_W x = h_W."""
-        H0 = None
         for it in range(iters):
             W = W & hmask
             slots = jnp.nonzero(W, size=ns, fill_value=-1)[0].astype(jnp.int32)
@@ -173,8 +163,6 @@ def guessed_cascade(A, b, D, f, im, rank_tol: float, params, iters: int, guess=N
             zx = M @ x - t
             g = M.T @ (zx * wts)
             dh = (h - G @ x)[jnp.maximum(slots, 0)]
-            # No refinement sweeps: they would converge to the unregularised step, whose rounding
-            # along the directions this level does not see is amplified by 1 / eps.
             p, lam, piv, _ = eqp_solve(F, H, g, occ, dh, eps, sweeps=SWEEPS)
             x_new = x + p
             gnorm = jnp.linalg.norm(g)
