@@ -10,6 +10,7 @@ gathers/scatters, sorts, argmin/max); elementwise ops mostly fuse, so heavy is t
     python benchmarks/profile_hqp.py            # training stack (T1 eliminated), 36 variables
     python benchmarks/profile_hqp.py --n 20 --json out.json
     python benchmarks/profile_hqp.py --stack deployment --batch 8
+    python benchmarks/profile_hqp.py --block-rank off     # equality rows by Gram-Schmidt (the CPU's default)
 
 Two builds are counted: unbatched (what a single robot runs: each level keeps its last
 factorisation while the working set and hinge pattern stay the same, a ``lax.cond``) and batched
@@ -46,6 +47,11 @@ HEAVY = {
     "scatter-max", "scatter_max", "sort", "cumsum", "cumlogsumexp", "cummax", "dynamic_slice",
     "dynamic_update_slice", "lu", "qr", "svd", "eigh", "householder_product", "reduce_precision",
 }
+
+
+# linalg.append_rows_block's Gram-Schmidt completion (a cond): counted as taken this often. Measured
+# on the follower's problems (20 pairs of perturbed stances, float32, 120 level updates): never.
+GS_COMPLETION_SHARE = 0.0
 
 
 def _sub_jaxprs(eqn):
@@ -88,6 +94,8 @@ def count(jaxpr, while_trips, path="", report=None, depth=0, cond_weight=None):
                   for br in eqn.params["branches"]]
             hi, lo = max(cs), min(cs)
             w = 1.0 if cond_weight is None else cond_weight
+            if "gs_completion" in str(eqn.source_info.name_stack):
+                w = GS_COMPLETION_SHARE
             tot += w * hi[0] + (1 - w) * lo[0]; heavy += w * hi[1] + (1 - w) * lo[1]
         else:
             subs = list(_sub_jaxprs(eqn))
@@ -98,6 +106,17 @@ def count(jaxpr, while_trips, path="", report=None, depth=0, cond_weight=None):
             else:
                 tot += 1; heavy += int(name in HEAVY)
     return tot, heavy
+
+
+def _count_whiles(jaxpr):
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name == "while"
+        if "gs_completion" in str(eqn.source_info.name_stack):
+            continue  # not taken (GS_COMPLETION_SHARE); its loop gets no trip count
+        for sub in _sub_jaxprs(eqn):  # while bodies, scan bodies, cond branches
+            n += _count_whiles(sub)
+    return n
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -152,7 +171,11 @@ def main():
     ap.add_argument("--stack", default="training", choices=["training", "deployment"])
     ap.add_argument("--batch", type=int, default=8, help="problems in the vmapped (batched) build counted")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--block-rank", choices=("on", "off", "auto"), default="on",
+                    help="hqp.solve's block_rank: 'on' (default) profiles the GPU's build; 'auto' what this "
+                         "backend gets")
     args = ap.parse_args()
+    block = {"on": True, "off": False, "auto": None}[args.block_rank]
     jax.config.update("jax_enable_x64", True)
     from wbcl_jax.hqp import HQPWarmStart, Task, solve
 
@@ -160,8 +183,8 @@ def main():
     probs = [p for p, _ in pairs]
     to_tasks = lambda lv: [Task(*[None if a is None else jnp.asarray(a) for a in t]) for t in lv]
     shapes = [(t[0].shape, t[2].shape) for t in probs[0]]
-    cold = jax.jit(lambda lv: solve(to_tasks(lv)))
-    warm = jax.jit(lambda lv, ws: solve(to_tasks(lv), warm_start=ws))
+    cold = jax.jit(lambda lv: solve(to_tasks(lv), block_rank=block))
+    warm = jax.jit(lambda lv, ws: solve(to_tasks(lv), warm_start=ws, block_rank=block))
 
     t0 = time.perf_counter(); r = cold(probs[0]); jax.block_until_ready(r); c_cold = time.perf_counter() - t0
     t0 = time.perf_counter(); jax.block_until_ready(warm(pairs[0][1], r.warm)); c_warm = time.perf_counter() - t0
@@ -203,8 +226,8 @@ def main():
         patches = (mock.patch.object(active_set, "eqp_step",
                                      counted("factor", counted("solve", active_set.eqp_step))), contextlib.nullcontext())
     with patches[0], patches[1]:
-        cold_c = jax.jit(lambda lv: solve(to_tasks(lv)))
-        warm_c = jax.jit(lambda lv, ws: solve(to_tasks(lv), warm_start=ws))
+        cold_c = jax.jit(lambda lv: solve(to_tasks(lv), block_rank=block))
+        warm_c = jax.jit(lambda lv, ws: solve(to_tasks(lv), warm_start=ws, block_rank=block))
         for label in ("cold", "warm"):
             f_ = s_ = 0.0
             for lv, nxt in pairs[1:]:
@@ -222,7 +245,7 @@ def main():
             fixed = n_lv if label == "warm" else 0
             fact[label] = dict(factorisations=f_, newton_solves=s_,
                                miss_share=max(0.0, (f_ - fixed) / max(s_ - fixed, 1e-9)))
-    res = dict(jax=jax.__version__, fact=fact, levels=[dict(A=list(a), D=list(d)) for a, d in shapes],
+    res = dict(jax=jax.__version__, block_rank=args.block_rank, fact=fact, levels=[dict(A=list(a), D=list(d)) for a, d in shapes],
                cold_ms=1e3 * float(np.median(tc)), warm_ms=1e3 * float(np.median(tw)),
                compile_s=dict(cold=c_cold, warm=c_warm), iters_cold=itc.tolist(), iters_warm=itw.tolist(),
                status_cold=stc, status_warm=stw, profile={})
@@ -231,14 +254,18 @@ def main():
         rep = []
         # while loops appear once in the level scan body (one trip count for all levels: the
         # mean over levels) and once in the minimum-norm level.
-        # In the level body: the active-set while loop, then the two Gram-Schmidt loops (rows up to
-        # the last live equality row; working-set slots, only at levels that add rank: estimated
-        # by the number of active hard rows at the end, an upper bound).
+        # In the level body: the active-set while loop, then the Gram-Schmidt loop over the
+        # working-set slots (only at levels that add rank: estimated by the number of active hard
+        # rows at the end, an upper bound); before the block update of the equality span
+        # (linalg.project_out) also one over the level's rows (up to the last live row).
         live = [max([i + 1 for i, on in enumerate(np.asarray(t[4]) if t[4] is not None else np.ones(t[0].shape[0], bool)) if on], default=0)
                 for t in probs[1]]
         n_act = float(sum(np.sum(a) for a in r.active))
-        trips = [float(np.mean(its[:-1])), float(np.mean(live)),
-                 float(np.mean([n_act if l else 0.0 for l in live])), float(its[-1])]
+        slots_trips = float(np.mean([n_act if l else 0.0 for l in live]))
+        if _count_whiles(jxp) >= 4:  # before the block projector update: a Gram-Schmidt loop over the rows
+            trips = [float(np.mean(its[:-1])), float(np.mean(live)), slots_trips, float(its[-1])]
+        else:
+            trips = [float(np.mean(its[:-1])), slots_trips, float(its[-1])]
         tot, hv = count(jxp, list(trips), report=rep, cond_weight=fact[label]["miss_share"])
         tot_u, hv_u = count(jxp, list(trips))
         # batched: vmap over --batch copies (the batching rule's build; same trip counts)

@@ -100,14 +100,16 @@ def make_set(seed, n, cfg):
 
 # ----------------------------------------------------------------------------- batched solve
 
-def _one(A, b, D, f, em, im, warm=None, fast=False, fast_iters=0):
+def _one(A, b, D, f, em, im, warm=None, fast=False, fast_iters=0, block=False):
     tasks = [Task(A[k], b[k], D[k], f[k], em[k], im[k]) for k in range(A.shape[0])]
-    return solve(tasks, warm_start=warm, fast_path=fast, fast_iters=fast_iters)
+    return solve(tasks, warm_start=warm, fast_path=fast, fast_iters=fast_iters, block_rank=block)
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(warm: bool, dtype: str, fast: bool = False, fast_iters: int = 0):
+def _batched(warm: bool, dtype: str, fast: bool = False, fast_iters: int = 0, block: bool = False):
     del dtype  # part of the cache key: one compiled function per precision
+    if block:
+        return jax.jit(jax.vmap(functools.partial(_one, block=True)))
     if fast:
         return jax.jit(jax.vmap(functools.partial(_one, fast=True, fast_iters=fast_iters)))
     if warm:
@@ -118,7 +120,7 @@ def _batched(warm: bool, dtype: str, fast: bool = False, fast_iters: int = 0):
     return jax.jit(jax.vmap(_one))
 
 
-def solve_batch(padded, dtype, warm=None, fast=False, fast_iters=0):
+def solve_batch(padded, dtype, warm=None, fast=False, fast_iters=0, block=False):
     """padded: list of pad() tuples. warm: None or (wa, wv) arrays (n, NL, NI). Returns numpy pytree.
     Chunks are small for the big shape: under vmap a while_loop runs as long as its slowest member."""
     npdt = np.float64 if dtype == "f64" else np.float32
@@ -133,7 +135,7 @@ def solve_batch(padded, dtype, warm=None, fast=False, fast_iters=0):
             args = [np.stack([padded[i][j] for i in idx]) for j in range(6)]
             args = [a.astype(npdt) if a.dtype != bool else a for a in args]
             if warm is None:
-                r = _batched(False, dtype, fast, fast_iters)(*args)
+                r = _batched(False, dtype, fast, fast_iters, block)(*args)
             else:
                 wa = np.stack([warm[0][i] for i in idx]); wv = np.stack([warm[1][i] for i in idx])
                 r = _batched(True, dtype)(*args, wa, wv)
@@ -221,6 +223,32 @@ def test_slack_norms_match_reference_f32(problems, references, results_f32):
     bad = _agreement(problems, references, results_f32, "small", N_SMALL_F32, 1e-3)
     bad += _agreement(problems, references, results_f32, "full", N_FULL_F32, 1e-3)
     assert not bad, bad[:5]
+
+
+@pytest.fixture(scope="session")
+def results_block(padded):
+    """The block rank update (``block_rank=True``, the GPU's default) on the same problems."""
+    return {("f64", k): solve_batch(p, "f64", block=True) for k, p in padded.items()} | {
+        ("f32", "small"): solve_batch(padded["small"][:N_SMALL_F32], "f32", block=True),
+        ("f32", "full"): solve_batch(padded["full"][:N_FULL_F32], "f32", block=True)}
+
+
+@pytest.mark.parametrize("dtype", ["f64", "f32"])
+def test_block_rank_matches_reference(problems, references, results_f64, results_block, dtype):
+    """Adding each level's equality rows as one block (one eigh, linalg.append_rows_block) gives the
+    oracle's slack norms at the same tolerances as row-by-row Gram-Schmidt, the same held rank
+    in float64, status ok and finite x."""
+    n = dict(f64=(N_SMALL_F64, N_FULL_F64), f32=(N_SMALL_F32, N_FULL_F32))[dtype]
+    rtol = 1e-6 if dtype == "f64" else 1e-3
+    res = {k: results_block[(dtype, k)] for k in ("small", "full")}
+    bad = _agreement(problems, references, res, "small", n[0], rtol)
+    bad += _agreement(problems, references, res, "full", n[1], rtol)
+    assert not bad, bad[:5]
+    for k in ("small", "full"):
+        assert np.all(np.isfinite(res[k].x))
+        if dtype == "f64":
+            assert np.all(res[k].status == 0)
+            np.testing.assert_array_equal(res[k].rank, results_f64[k].rank)
 
 
 def test_status_ok_and_finite(results_f64, results_f32):
@@ -557,3 +585,35 @@ def test_unbatched_equals_batched_and_reuse_triggers(padded, results_f64):
         jax.effects_barrier()
     assert counts["solve"] > 0
     assert counts["factor"] < counts["solve"], counts   # cold random stacks: ~18 % skipped (242 of 295)
+
+
+def test_block_rank_update_completes_what_the_gram_cannot_resolve():
+    """float32: a row whose new component is 2e-3 of its norm is independent for Gram-Schmidt
+    (tau = 1e-3) but below the Gram's eigenvalue test (max(tau^2, 100 eps) ~ 1.2e-5, a ratio of
+    ~3.5e-3): the level falls back to Gram-Schmidt, unbatched and under vmap (where the batch
+    decides once), and leaves Q orthonormal; a clearly dependent row stays out."""
+    from wbcl_jax.hqp.linalg import append_rows, append_rows_block
+    nx, m, tau = 8, 3, 1e-3
+    rng = np.random.default_rng(5)
+    base = rng.standard_normal((2, nx)).astype(np.float32)
+    extra = base[0] + 2e-3 * np.linalg.norm(base[0]) * np.eye(nx, dtype=np.float32)[7]
+    dep = (base[0] + base[1]).astype(np.float32)
+    rows_ind = np.stack([base[0], base[1], extra])
+    rows_dep = np.stack([base[0], base[1], dep])
+    Q0 = jnp.zeros((nx, nx + m), jnp.float32)
+    r0 = jnp.zeros((), jnp.int32)
+    mask = jnp.ones(m, bool)
+    blk = jax.jit(lambda rows: append_rows_block(Q0, r0, rows, mask, tau))
+    gs = jax.jit(lambda rows: append_rows(jnp.zeros((nx, nx), jnp.float32), r0, rows, mask, tau)[:2])
+    for rows, want in ((rows_ind, 3), (rows_dep, 2)):
+        Q, rank = blk(jnp.asarray(rows))
+        assert int(rank) == want == int(gs(jnp.asarray(rows))[1])
+        Qk = np.asarray(Q)[:, :want]
+        np.testing.assert_allclose(Qk.T @ Qk, np.eye(want), atol=2e-5)
+        assert np.all(np.asarray(Q)[:, want:] == 0)
+        # every row lies in span(Q)
+        res = rows - (rows @ Qk) @ Qk.T
+        assert np.max(np.linalg.norm(res, axis=1) / np.linalg.norm(rows, axis=1)) < 1e-4
+    Qb, rb = jax.jit(jax.vmap(lambda rows: append_rows_block(Q0, r0, rows, mask, tau)))(
+        jnp.asarray(np.stack([rows_ind, rows_dep])))
+    assert np.asarray(rb).tolist() == [3, 2]

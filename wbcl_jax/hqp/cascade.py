@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from .active_set import STATUS_OK, LevelParams, solve_level
 from .fast import equality_cascade, guessed_cascade
-from .linalg import append_rows
+from .linalg import append_rows, append_rows_block
 from .task import Task
 
 
@@ -117,7 +117,7 @@ def _warm_masks(warm_start, tasks, mi):
 def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = None,
           tol: Optional[float] = None, reg: Optional[float] = None, rank_tol: Optional[float] = None,
           min_norm: bool = True, fast_path: bool = False, compact=0.25,
-          fast_iters: int = 0) -> HQPResult:
+          fast_iters: int = 0, block_rank: Optional[bool] = None) -> HQPResult:
     """Solve the hierarchy ``tasks`` (highest priority first). Pure; shapes fixed at trace time;
     works under ``jit``/``vmap``; the dtype follows the inputs.
 
@@ -133,6 +133,10 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     that fits). ``fast_iters``: where the equality cascade's check fails, try that many
     primal-dual active-set steps per level with their KKT check (``fast.guessed_cascade``, exact
     where it answers, binding rows included) before the active-set cascade; 0: skip.
+    ``block_rank``: add each level's equality rows to the held basis as one block
+    (``linalg.append_rows_block``: one ``eigh``, fewer sequential kernels) instead of row by row
+    by Gram-Schmidt; None: the block off the CPU (where it is ~20 % slower, docs/hqp.md), on
+    elsewhere, decided by ``jax.default_backend()`` at trace time.
     """
     tasks = list(tasks)
     if not tasks:
@@ -143,6 +147,9 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.float32
     params, rank_tol = default_params(dtype, nx, max_iter, tol, reg, rank_tol)
+    if block_rank is None:
+        block_rank = jax.default_backend() != "cpu"
+    block_rank = bool(block_rank)
     me = max(1, max(t.neq for t in tasks))
     mi = max(1, max(t.nin for t in tasks))
 
@@ -167,9 +174,9 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     # working set and hinge pattern stay the same (lax.cond, exact); batched (under vmap a cond
     # runs both branches) it refactorises every step, as before. ``_by_batching`` picks per call.
     core_b = functools.partial(_solve_padded, params=params, rank_tol=rank_tol, min_norm=min_norm,
-                               has_warm=warm is not None)
+                               has_warm=warm is not None, block_rank=block_rank)
     core_u = functools.partial(_solve_padded, params=params._replace(reuse=True), rank_tol=rank_tol,
-                               min_norm=min_norm, has_warm=warm is not None)
+                               min_norm=min_norm, has_warm=warm is not None, block_rank=block_rank)
     args = (A, b, em, D, f, im, wa, wv, wr)
     if fast_path and min_norm:
         solver = _fast_or_full(core_u, core_b, rank_tol, tuple(t.neq for t in tasks), compact,
@@ -290,7 +297,7 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
     return fast_or_full
 
 
-def _solve_padded(A, b, em, D, f, im, wa, wv, wr, *, params, rank_tol, min_norm, has_warm):
+def _solve_padded(A, b, em, D, f, im, wa, wv, wr, *, params, rank_tol, min_norm, has_warm, block_rank=False):
     """The active-set cascade on the padded stack; returns
     ``(x, iterations, final_iterations, status, level_status, rank, working)``."""
     L, mi, nx = D.shape
@@ -322,7 +329,10 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, *, params, rank_tol, min_norm,
         h = jax.lax.dynamic_update_slice(h, hk, (k * mi,))
         hmask = jax.lax.dynamic_update_slice(hmask, hok, (k * mi,))
         rank_before = rank
-        Q, rank, _ = append_rows(Q, rank, Ak, emk, rank_tol)
+        if block_rank:
+            Q, rank = append_rows_block(Q, rank, Ak, emk, rank_tol)
+        else:
+            Q, rank, _ = append_rows(Q, rank, Ak, emk, rank_tol)
         # A working-set row may now be implied by the new equalities: drop it (it stays tight).
         # Without new equality rows the slots stay independent: the check is skipped.
         keep = _independent_slots(Q, rank, G, slots, rank_tol, rank > rank_before)
@@ -330,7 +340,8 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, *, params, rank_tol, min_norm,
         return (x, Q, rank, h, hmask, slots), (it, st, ws)
 
     x0 = jnp.zeros(nx, dtype)
-    carry = (x0, jnp.zeros((nx, nx), dtype), jnp.zeros((), jnp.int32), jnp.zeros(L * mi, dtype),
+    # Block update: Q gets nx + me columns, so a level's block of me new columns always fits.
+    carry = (x0, jnp.zeros((nx, nx + (A.shape[1] if block_rank else 0)), dtype), jnp.zeros((), jnp.int32), jnp.zeros(L * mi, dtype),
              jnp.zeros(L * mi, bool), jnp.full((ns,), -1, jnp.int32))
     if warm is not None:
         _, wv_s, wr_s = warm

@@ -124,3 +124,84 @@ def eqp_solve(F: EQPFactor, H, g, occ, dh, eps=0.0, sweeps=2):
     p = ph + py
     lam = -(GCt @ (H @ p + g))
     return p, lam, F.piv, P @ g
+
+
+def append_rows_block(Q, rank, rows, mask, tau):
+    """``append_rows`` for a whole level at once: same ``(Q, rank)`` result (up to the basis
+    chosen inside the new span), one ``eigh`` instead of one Gram-Schmidt step per row (on the
+    GPU ~10 sequential kernels each). ``Q`` must have at least ``rank + rows.shape[0]`` columns
+    (the cascade pads it to nx + m), so the new block never lands on held columns.
+
+    Rows are scaled to unit norm (the span does not change) and projected out of span(Q); the
+    directions of their Gram with eigenvalue above ``max(tau^2, 100 eps)`` are orthonormalised
+    against Q and among themselves by two rounds of block Gram-Schmidt with CholeskyQR (BCGS2,
+    "twice is enough", so float32 keeps Q orthonormal to working precision). The Gram squares
+    each component, so its test resolves less than Gram-Schmidt's (float32: a component ratio of
+    ~3.5e-3, not ``tau`` = 1e-3), and its best-fit span can spread such a component over several
+    nearly dependent rows: if any live row keeps more than ``tau / 10`` of its norm outside the
+    new span, the level is redone by Gram-Schmidt row by row from the held ``Q`` (``lax.cond``;
+    under ``vmap`` decided once per batch, see ``_append_block``'s batching rule), so the rank
+    decision is Gram-Schmidt's wherever the two could differ.
+    """
+    tau = jnp.asarray(tau, Q.dtype)
+    return _append_block(Q, rank, rows, mask, tau)
+
+
+def _orthonormal_block(Q, U, keep):
+    """U's ``keep`` columns made orthonormal and orthogonal to Q's (one BCGS round)."""
+    dtype = U.dtype
+    U = U - Q @ (Q.T @ U)
+    C = jnp.linalg.cholesky(U.T @ U + jnp.diag(jnp.where(keep, 0.0, 1.0).astype(dtype)))
+    return solve_triangular(C, U.T, lower=True).T * keep
+
+
+def _append_block_main(Q, rank, rows, mask, tau):
+    dtype = Q.dtype
+    tiny = jnp.finfo(dtype).tiny
+    a = rows * mask[:, None]
+    na = jnp.linalg.norm(a, axis=-1)
+    an = a / jnp.where(na > tiny, na, 1.0)[:, None]
+    B = an - (an @ Q) @ Q.T                                                 # (m, nx): outside span(Q)
+    B = B - (B @ Q) @ Q.T
+    lam, V = jnp.linalg.eigh(B @ B.T)                                       # ascending: kept ones last
+    lam, V = lam[::-1], V[:, ::-1]                                          # kept ones first
+    keep = lam > jnp.maximum(tau * tau, 100.0 * jnp.finfo(dtype).eps)
+    s = jnp.where(keep, jax.lax.rsqrt(jnp.where(keep, lam, 1.0)), 0.0)
+    U = B.T @ (V * s)                                                       # (nx, m), ~orthonormal
+    U = _orthonormal_block(Q, _orthonormal_block(Q, U, keep), keep)
+    added = jnp.sum(keep).astype(rank.dtype)
+    # Columns >= rank are zero: the block's zero (dropped) columns overwrite zeros.
+    Q = jax.lax.dynamic_update_slice(Q, U.astype(dtype), (jnp.zeros((), rank.dtype), rank))
+    # Rows not clearly inside the new span: the Gram's best-fit span can spread a component that
+    # Gram-Schmidt would keep (above tau, in row order) over several nearly dependent rows, each
+    # left with less than tau; a tenth of tau separates those from rounding (float32 ~1e-6).
+    left = jnp.linalg.norm(an - (an @ Q) @ Q.T, axis=-1)
+    need = jnp.any(mask & (na > tiny) & (left > 0.1 * tau))
+    return Q, rank + added, need
+
+
+def _append_rows_gs(Q, rank, rows, mask, tau):
+    Q, rank, _ = append_rows(Q, rank, rows, mask, tau)
+    return Q, rank
+
+
+@jax.custom_batching.custom_vmap
+def _append_block(Q, rank, rows, mask, tau):
+    Qb, rb, need = _append_block_main(Q, rank, rows, mask, tau)
+    with jax.named_scope("gs_completion"):  # benchmarks/profile_hqp.py counts this cond apart
+        return jax.lax.cond(need, lambda: _append_rows_gs(Q, rank, rows, mask, tau), lambda: (Qb, rb))
+
+
+@_append_block.def_vmap
+def _append_block_vmap(axis_size, in_batched, Q, rank, rows, mask, tau):
+    Q, rank, rows, mask, tau = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+                                for a, bt in zip((Q, rank, rows, mask, tau), in_batched)]
+    Qb, rb, need = jax.vmap(_append_block_main)(Q, rank, rows, mask, tau)
+    # One decision for the batch (a select would run the Gram-Schmidt loop for every problem);
+    # the problems that did not need it keep the block's answer.
+    def gs():
+        Qg, rg = jax.vmap(_append_rows_gs)(Q, rank, rows, mask, tau)
+        return jnp.where(need[:, None, None], Qg, Qb), jnp.where(need, rg, rb)
+    with jax.named_scope("gs_completion"):
+        out = jax.lax.cond(jnp.any(need), gs, lambda: (Qb, rb))
+    return out, (True, True)
