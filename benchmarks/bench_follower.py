@@ -174,6 +174,8 @@ def main():
     ap.add_argument("--target-spread", type=float, default=0.3,
                     help="targets = default pose + U(-s, s) rad (0.3: limits bind often; 0.02: near the pose)")
     ap.add_argument("--fast-path", choices=("on", "off"), default="on", help="the HQP's checked equality cascade")
+    ap.add_argument("--block-rank", choices=("on", "off", "auto"), default="auto",
+                    help="FollowerConfig.block_rank (auto: the block off the CPU)")
     ap.add_argument("--quick", action="store_true", help="2 envs, few reps (CPU smoke run)")
     ap.add_argument("--no-single", action="store_true")
     ap.add_argument("--only-follower", action="store_true", help="batched: time the follower alone")
@@ -186,7 +188,8 @@ def main():
     m = load_model("flat")
     spec = robot_spec(m)
     base = TRAINING_CONFIG if a.stack == "training" else dataclasses.replace(DEPLOYMENT_CONFIG, control_dt=0.02)
-    cfg = dataclasses.replace(base, eliminate_dynamics=not a.no_eliminate, fast_path=a.fast_path == "on")
+    cfg = dataclasses.replace(base, eliminate_dynamics=not a.no_eliminate, fast_path=a.fast_path == "on",
+                              block_rank={"on": True, "off": False, "auto": None}[a.block_rank])
     if a.max_iter:
         # One batched row per cap, same states and targets, same process (the caps' speed/accuracy trade).
         rows = {}
@@ -202,7 +205,8 @@ def main():
     dev = jax.devices()[0]
     res = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
                machine=platform.processor() or platform.machine(), stack=a.stack,
-               eliminate=not a.no_eliminate, fast_path=a.fast_path, target_spread=a.target_spread,
+               eliminate=not a.no_eliminate, fast_path=a.fast_path, block_rank=a.block_rank,
+               target_spread=a.target_spread,
                qp_levels=[list(l) for l in wbc.qp_levels])
     res["batched"] = bench_batched(m, spec, wbc, a.envs, a.reps, a.target_spread, a.only_follower)
     if not a.no_single:

@@ -115,6 +115,10 @@ def test_config_validation_errors(robot, tmp_path):
         with pytest.raises(ValueError, match="fast_iters"):
             config_from_dict({"fast_iters": bad})
     assert config_from_dict({"fast_iters": 3.0}).fast_iters == 3
+    for bad in (1, "yes"):
+        with pytest.raises(ValueError, match="block_rank"):
+            config_from_dict({"block_rank": bad})
+    assert config_from_dict({"block_rank": True}).block_rank is True
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"friction": 0.3}))
     with pytest.raises(ValueError, match="'friction'"):
@@ -188,6 +192,21 @@ def test_torques_within_limits_random(robot):
         assert np.abs(xt).max() <= 12.0 * 1.02  # the QP itself respects T3 (up to its tolerance)
         assert np.abs(tau).max() > 11.0  # the cap is reached: the test exercises it
         assert int(np.asarray(st.info.fallbacks).sum()) == 0
+
+
+def test_block_rank_gives_the_same_torques(robot):
+    """The GPU's build of the active-set solve (held equalities added a level at a time,
+    ``block_rank=True``) and the CPU's (row by row) give the same torques on limit-bound states."""
+    m, spec = robot
+    _, fn_rows = solver(spec, dataclasses.replace(TRAIN_CAP, block_rank=False))
+    wbc, fn_block = solver(spec, dataclasses.replace(TRAIN_CAP, block_rank=True))
+    terms, inp = random_batch(m, spec, 3, near_limits=True)
+    t_rows, _, s_rows = fn_rows(terms, inp, init_states(wbc))
+    t_block, st, s_block = fn_block(terms, inp, init_states(wbc))
+    assert int(np.asarray(st.info.fallbacks).sum()) == 0
+    assert np.asarray(s_rows.result.iterations).sum() > 0  # the active set ran (not only the fast path)
+    np.testing.assert_allclose(np.asarray(t_block), np.asarray(t_rows), atol=2e-2 * CAP)
+    np.testing.assert_array_equal(np.asarray(s_block.result.rank), np.asarray(s_rows.result.rank))
 
 
 def test_limits_inactive_gives_inverse_dynamics(robot):

@@ -87,6 +87,10 @@ class FollowerConfig:
     # checked against each level's KKT conditions (hqp.fast.guessed_cascade: exact where it
     # answers, binding torque and joint limits included) before the active-set solve; 0: off.
     fast_iters: int = 0
+    # Held equalities of the active-set solve added a level at a time (one Gram eigh; hqp.solve's
+    # block_rank: ~25 % fewer sequential GPU kernels) or row by row (Gram-Schmidt); None: the
+    # block off the CPU, row by row on it (not faster there, docs/hqp.md).
+    block_rank: bool | None = None
     # Joint impedance around the solve's own predicted motion while its torque is held between
     # solves (the env's physics substeps): tau_k = tau + hold_kp (q_pred - q) + hold_kd (qd_pred - qd),
     # q_pred/qd_pred integrated from the solve's state and joint accelerations, clipped to the torque
@@ -167,6 +171,8 @@ def _validate(c: FollowerConfig, spec: RobotSpec | None):
         _err("max_iter", f"must be >= 1, got {c.max_iter}")
     if not isinstance(c.fast_iters, int) or isinstance(c.fast_iters, bool) or c.fast_iters < 0:
         _err("fast_iters", f"must be an integer >= 0, got {c.fast_iters!r}")
+    if c.block_rank is not None and not isinstance(c.block_rank, bool):
+        _err("block_rank", f"must be true, false or absent (auto), got {c.block_rank!r}")
     if not isinstance(c.compact, tuple) or not all(isinstance(v, (int, float)) and 0 < v < 1 for v in c.compact):
         _err("compact", f"must be a list of fractions in (0, 1), got {c.compact!r}")
     names = set()
