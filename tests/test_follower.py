@@ -200,12 +200,13 @@ def test_block_rank_gives_the_same_torques(robot):
     m, spec = robot
     _, fn_rows = solver(spec, dataclasses.replace(TRAIN_CAP, block_rank=False))
     wbc, fn_block = solver(spec, dataclasses.replace(TRAIN_CAP, block_rank=True))
-    terms, inp = random_batch(m, spec, 3, near_limits=True)
+    terms, inp = random_batch(m, spec, 4, near_limits=True)
     t_rows, _, s_rows = fn_rows(terms, inp, init_states(wbc))
     t_block, st, s_block = fn_block(terms, inp, init_states(wbc))
     assert int(np.asarray(st.info.fallbacks).sum()) == 0
     assert np.asarray(s_rows.result.iterations).sum() > 0  # the active set ran (not only the fast path)
-    np.testing.assert_allclose(np.asarray(t_block), np.asarray(t_rows), atol=2e-2 * CAP)
+    # Measured 3e-4 N m at most (float32, other bases of the same spans).
+    np.testing.assert_allclose(np.asarray(t_block), np.asarray(t_rows), atol=1e-2)
     np.testing.assert_array_equal(np.asarray(s_block.result.rank), np.asarray(s_rows.result.rank))
 
 
