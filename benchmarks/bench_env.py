@@ -54,19 +54,22 @@ def bench(n_envs: int, scene: str, steps: int, auto_reset: bool = True) -> dict:
 def bare_variants(n_envs: int, steps: int) -> list[dict]:
     """Bare physics of model variants, to see what sets the physics cost: foot bodies fused into the
     shanks (as MuJoCo's URDF import does), elliptic instead of pyramidal friction cones, joint-limit
-    constraints off, and the matmul precision."""
+    constraints off, the matmul precision, and the MJCF's IMU sensors on (the env disables them)."""
     import mujoco
 
     from wbcl_jax import robot
 
-    variants = [  # (fused feet, cone, joint limits, precision)
-        (False, "pyramidal", True, "highest"), (False, "pyramidal", True, "default"),
-        (True, "pyramidal", True, "highest"), (True, "elliptic", True, "highest"),
-        (True, "pyramidal", False, "highest"), (True, "elliptic", False, "default"),
+    variants = [  # (fused feet, cone, joint limits, precision, sensors)
+        (False, "pyramidal", True, "highest", False), (False, "pyramidal", True, "highest", True),
+        (False, "pyramidal", True, "default", False),
+        (True, "pyramidal", True, "highest", False), (True, "elliptic", True, "highest", False),
+        (True, "pyramidal", False, "highest", False), (True, "elliptic", False, "default", False),
     ]
     rows = []
-    for fuse, cone, limits, precision in variants:
+    for fuse, cone, limits, precision, sensors in variants:
         spec = mujoco.MjSpec.from_file(str(robot.scene_path("flat")))
+        if not sensors:  # as the env steps it (envs/hexapod.py, mjx_model)
+            spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         spec.compiler.fusestatic = fuse
         if cone == "elliptic":
             spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
@@ -86,7 +89,8 @@ def bare_variants(n_envs: int, steps: int) -> list[dict]:
 
         with jax.default_matmul_precision(precision):
             t, c = timeit(physics, data, repeats=3)
-        rows.append({"envs": n_envs, "fused_feet": fuse, "cone": cone, "joint_limits": limits, "nbody": m.nbody,
+        rows.append({"envs": n_envs, "fused_feet": fuse, "cone": cone, "joint_limits": limits, "sensors": sensors,
+                     "nbody": m.nbody,
                      "precision": precision, "bare_physics_steps_per_s": n_envs * steps / t, "compile_s": c})
         print(rows[-1], flush=True)
     return rows

@@ -13,6 +13,7 @@ from conftest import N_ENVS
 from wbcl_jax import robot
 from wbcl_jax.envs import EST_SIZE, OBS_SIZE, PRIV_SIZE, EnvConfig, HexapodEnv, rewards, safety, terrain
 from wbcl_jax.envs.config import SafetyConfig, replace
+from wbcl_jax.envs.hexapod import mjx_model
 
 
 def test_spaces_have_the_papers_sizes(flat_env, flat_fns):
@@ -78,7 +79,9 @@ def test_mjx_matches_mujoco_c_on_the_same_controls():
         mujoco.mj_step(m, d)
         ctrls.append(ctrl.copy())
         qs.append(d.qpos.copy())
-    mx = mjx.put_model(m)
+    flags = int(m.opt.disableflags)
+    mx = mjx_model(m)  # the env's MJX model (sensors off) against the C engine with its sensors on
+    assert int(m.opt.disableflags) == flags and not flags & int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
     dx = mjx.make_data(mx).replace(qpos=jnp.asarray(qs[0] * 0 + np.r_[0, 0, 0.18, 1, 0, 0, 0, spec.default_pose]))
 
     @jax.jit
@@ -92,6 +95,14 @@ def test_mjx_matches_mujoco_c_on_the_same_controls():
     qc = np.array(qs)
     np.testing.assert_allclose(qj[:, :3], qc[:, :3], atol=3e-3)  # base position [m]
     np.testing.assert_allclose(qj[:, 7:], qc[:, 7:], atol=2e-2)  # joints [rad]
+
+
+def test_env_steps_mjx_without_sensors(flat_env):
+    """The env's MJX model computes no sensors (it never reads sensordata); its MuJoCo model keeps them."""
+    sensor = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+    assert int(flat_env.mx.opt.disableflags) & sensor
+    assert not int(flat_env.mj_model.opt.disableflags) & sensor
+    assert flat_env.mj_model.nsensor == 3
 
 
 def test_nan_in_one_env_resets_that_env_only(flat_fns):

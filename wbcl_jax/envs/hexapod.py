@@ -33,6 +33,20 @@ from wbcl_jax.envs import safety, terrain
 from wbcl_jax.envs.config import PENALTY_TERMS, EnvConfig
 from wbcl_jax.follower import FollowerInput, PDFollower
 
+
+def mjx_model(mj_model: mujoco.MjModel) -> mjx.Model:
+    """The MJX model the env steps: ``mj_model`` with sensors disabled (``mjDSBL_SENSOR``). The env
+    reads the state, never ``sensordata``, and the IMU's accelerometer alone costs MJX an extra
+    RNE pass every physics step (bare mjx.step, 2-core CPU: 15 % fewer HLO ops; 256 envs 30.9-33.4k
+    against 29.0-29.4k steps/s, 128 envs within noise; the dynamics are unchanged). ``mj_model``
+    itself is left as it was."""
+    flags = int(mj_model.opt.disableflags)
+    mj_model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+    try:
+        return mjx.put_model(mj_model)
+    finally:
+        mj_model.opt.disableflags = flags
+
 OBS_SIZE = 64
 PRIV_SIZE = 76
 EST_SIZE = 10
@@ -81,7 +95,7 @@ class HexapodEnv(Env):
         self.solves_per_step = solves_per_step
         self.substeps_per_solve = n_sub // solves_per_step
         self.auto_reset = auto_reset
-        self.mx = mjx.put_model(self.mj_model)
+        self.mx = mjx_model(self.mj_model)
         layout = robot_lib.numeric(self.mj_model, "terrain_grid")  # curriculum grid scenes declare it
         grid = (int(layout[0]), int(layout[1]), float(layout[2])) if layout is not None else None
         self.terrain = terrain.terrain_info(self.mj_model, self.spec.terrain_geom_id, grid)
