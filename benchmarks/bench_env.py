@@ -108,7 +108,7 @@ def main():
     a = p.parse_args()
     if a.variants:
         rows = bare_variants(4096 if not a.quick else 8, 100 if not a.quick else 5)
-        print(markdown_table(rows, ["envs", "fused_feet", "cone", "joint_limits", "nbody", "precision",
+        print(markdown_table(rows, ["envs", "fused_feet", "cone", "joint_limits", "sensors", "nbody", "precision",
                                     "bare_physics_steps_per_s"]))
         write_json(a.out, {"machine": machine(), "rows": rows})
         return
