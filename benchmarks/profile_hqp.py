@@ -256,13 +256,13 @@ def main():
         # mean over levels) and once in the minimum-norm level.
         # In the level body: the active-set while loop, then the Gram-Schmidt loop over the
         # working-set slots (only at levels that add rank: estimated by the number of active hard
-        # rows at the end, an upper bound); before the block update of the equality span
-        # (linalg.project_out) also one over the level's rows (up to the last live row).
+        # rows at the end, an upper bound); with --block-rank off also one over the level's rows
+        # (up to the last live row) before it.
         live = [max([i + 1 for i, on in enumerate(np.asarray(t[4]) if t[4] is not None else np.ones(t[0].shape[0], bool)) if on], default=0)
                 for t in probs[1]]
         n_act = float(sum(np.sum(a) for a in r.active))
         slots_trips = float(np.mean([n_act if l else 0.0 for l in live]))
-        if _count_whiles(jxp) >= 4:  # before the block projector update: a Gram-Schmidt loop over the rows
+        if _count_whiles(jxp) >= 4:  # row-by-row build: a Gram-Schmidt loop over the level's rows
             trips = [float(np.mean(its[:-1])), float(np.mean(live)), slots_trips, float(its[-1])]
         else:
             trips = [float(np.mean(its[:-1])), slots_trips, float(its[-1])]

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from .active_set import STATUS_OK, LevelParams, solve_level
 from .fast import equality_cascade, guessed_cascade
-from .linalg import append_rows, append_rows_block
+from .linalg import append_rows, append_rows_block, broadcast_unbatched
 from .task import Task
 
 
@@ -135,7 +135,7 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     where it answers, binding rows included) before the active-set cascade; 0: skip.
     ``block_rank``: add each level's equality rows to the held basis as one block
     (``linalg.append_rows_block``: one ``eigh``, fewer sequential kernels) instead of row by row
-    by Gram-Schmidt; None: the block off the CPU (where it is ~20 % slower, docs/hqp.md), on
+    by Gram-Schmidt; None: the block off the CPU (where it measured slower, docs/hqp.md), on
     elsewhere, decided by ``jax.default_backend()`` at trace time.
     """
     tasks = list(tasks)
@@ -192,10 +192,6 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
         v.append((jnp.maximum(D[k] @ x - f[k], 0.0) * im[k])[: t.nin])
         act.append(active_all[k][: t.nin])
     return HQPResult(x, tuple(w), tuple(v), tuple(act), iters, final_it, status, lstat, rank, working)
-
-
-def _broadcast_args(axis_size, in_batched, args):
-    return [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, bt in zip(args, in_batched)]
 
 
 def _by_batching(core_u, core_b):
@@ -262,7 +258,7 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
 
     @fast_or_full.def_vmap
     def _rule(axis_size, in_batched, *args):
-        args = _broadcast_args(axis_size, in_batched, args)
+        args = broadcast_unbatched(axis_size, in_batched, args)
         res, ok = jax.vmap(fast)(*args)
         if fast_iters:
             def with_guess():
@@ -341,7 +337,8 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, *, params, rank_tol, min_norm,
 
     x0 = jnp.zeros(nx, dtype)
     # Block update: Q gets nx + me columns, so a level's block of me new columns always fits.
-    carry = (x0, jnp.zeros((nx, nx + (A.shape[1] if block_rank else 0)), dtype), jnp.zeros((), jnp.int32), jnp.zeros(L * mi, dtype),
+    Q0 = jnp.zeros((nx, nx + (A.shape[1] if block_rank else 0)), dtype)
+    carry = (x0, Q0, jnp.zeros((), jnp.int32), jnp.zeros(L * mi, dtype),
              jnp.zeros(L * mi, bool), jnp.full((ns,), -1, jnp.int32))
     if warm is not None:
         _, wv_s, wr_s = warm

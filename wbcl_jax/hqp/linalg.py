@@ -126,6 +126,11 @@ def eqp_solve(F: EQPFactor, H, g, occ, dh, eps=0.0, sweeps=2):
     return p, lam, F.piv, P @ g
 
 
+def broadcast_unbatched(axis_size, in_batched, args):
+    """The arguments of a ``custom_vmap`` rule with the unbatched ones broadcast to the batch."""
+    return [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, bt in zip(args, in_batched)]
+
+
 def append_rows_block(Q, rank, rows, mask, tau):
     """``append_rows`` for a whole level at once: same ``(Q, rank)`` result (up to the basis
     chosen inside the new span), one ``eigh`` instead of one Gram-Schmidt step per row (on the
@@ -194,8 +199,7 @@ def _append_block(Q, rank, rows, mask, tau):
 
 @_append_block.def_vmap
 def _append_block_vmap(axis_size, in_batched, Q, rank, rows, mask, tau):
-    Q, rank, rows, mask, tau = [a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
-                                for a, bt in zip((Q, rank, rows, mask, tau), in_batched)]
+    Q, rank, rows, mask, tau = broadcast_unbatched(axis_size, in_batched, (Q, rank, rows, mask, tau))
     Qb, rb, need = jax.vmap(_append_block_main)(Q, rank, rows, mask, tau)
     # One decision for the batch (a select would run the Gram-Schmidt loop for every problem);
     # the problems that did not need it keep the block's answer.
