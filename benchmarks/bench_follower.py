@@ -181,6 +181,9 @@ def main():
     ap.add_argument("--only-follower", action="store_true", help="batched: time the follower alone")
     ap.add_argument("--max-iter", default=None,
                     help="comma list of active-set caps per level to time in turn (batched only), e.g. 12,6,4")
+    ap.add_argument("--batch-stop", default=None,
+                    help="comma list of FollowerConfig.batch_stop fractions to time in turn (batched only), "
+                         "e.g. 0,0.02,0.05; with --max-iter, every pair")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     if a.quick:
@@ -190,16 +193,20 @@ def main():
     base = TRAINING_CONFIG if a.stack == "training" else dataclasses.replace(DEPLOYMENT_CONFIG, control_dt=0.02)
     cfg = dataclasses.replace(base, eliminate_dynamics=not a.no_eliminate, fast_path=a.fast_path == "on",
                               block_rank={"on": True, "off": False, "auto": None}[a.block_rank])
-    if a.max_iter:
-        # One batched row per cap, same states and targets, same process (the caps' speed/accuracy trade).
+    if a.max_iter or a.batch_stop:
+        # One batched row per (cap, stop), same states and targets, same process (the speed/accuracy trade).
+        caps = [int(v) for v in a.max_iter.split(",")] if a.max_iter else [cfg.max_iter]
+        stops = [float(v) for v in a.batch_stop.split(",")] if a.batch_stop else [cfg.batch_stop]
         rows = {}
-        for cap in (int(v) for v in a.max_iter.split(",")):
-            w = WholeBodyFollower(spec, dataclasses.replace(cfg, max_iter=cap))
-            b = bench_batched(m, spec, w, a.envs, a.reps, a.target_spread, a.only_follower)
-            rows[cap] = b
-            print(f"max_iter {cap:3d}: follower {b['follower_ms']:.3f} ms, mean iterations {b['mean_iterations']:.1f}, "
-                  f"status {b['status_counts']}, fast path {100 * b['fast_accepted']:.0f} %", flush=True)
-        write_json(a.out, dict(machine(), stack=a.stack, target_spread=a.target_spread, max_iter=rows))
+        for cap in caps:
+            for stop in stops:
+                w = WholeBodyFollower(spec, dataclasses.replace(cfg, max_iter=cap, batch_stop=stop))
+                b = bench_batched(m, spec, w, a.envs, a.reps, a.target_spread, a.only_follower)
+                rows[f"{cap},{stop}"] = b
+                print(f"max_iter {cap:3d} batch_stop {stop:.3f}: follower {b['follower_ms']:.3f} ms, mean iterations "
+                      f"{b['mean_iterations']:.1f}, status {b['status_counts']}, fast path {100 * b['fast_accepted']:.0f} %",
+                      flush=True)
+        write_json(a.out, dict(machine(), stack=a.stack, target_spread=a.target_spread, sweep=rows))
         return
     wbc = WholeBodyFollower(spec, cfg)
     dev = jax.devices()[0]

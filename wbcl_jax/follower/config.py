@@ -91,6 +91,13 @@ class FollowerConfig:
     # block_rank: ~25 % fewer sequential GPU kernels) or row by row (Gram-Schmidt); None: the
     # block off the CPU, row by row on it (not faster there, docs/hqp.md).
     block_rank: bool | None = None
+    # Under vmap (training), end each level's active-set loop once at most this fraction of the
+    # batch is still iterating; those envs keep their current iterate (feasible for the levels
+    # above, status 1, as at max_iter). A level's GPU time is its slowest env's iteration count,
+    # and the count has a long tail (flat_pd under kp 1000 / kd 60, 5120 solves, 128 a batch,
+    # max_iter 12: 38.6 batch-max iterations a solve over the levels, 28.6 with 0.05; docs/hqp.md).
+    # 0: every env runs to convergence or max_iter. Single solves (deployment) ignore it.
+    batch_stop: float = 0.0
     # Joint impedance around the solve's own predicted motion while its torque is held between
     # solves (the env's physics substeps): tau_k = tau + hold_kp (q_pred - q) + hold_kd (qd_pred - qd),
     # q_pred/qd_pred integrated from the solve's state and joint accelerations, clipped to the torque
@@ -173,6 +180,9 @@ def _validate(c: FollowerConfig, spec: RobotSpec | None):
         _err("fast_iters", f"must be an integer >= 0, got {c.fast_iters!r}")
     if c.block_rank is not None and not isinstance(c.block_rank, bool):
         _err("block_rank", f"must be true, false or absent (auto), got {c.block_rank!r}")
+    if not (isinstance(c.batch_stop, (int, float)) and not isinstance(c.batch_stop, bool)
+            and 0.0 <= c.batch_stop < 1.0):
+        _err("batch_stop", f"must be a fraction in [0, 1), got {c.batch_stop!r}")
     if not isinstance(c.compact, tuple) or not all(isinstance(v, (int, float)) and 0 < v < 1 for v in c.compact):
         _err("compact", f"must be a list of fractions in (0, 1), got {c.compact!r}")
     names = set()

@@ -159,7 +159,8 @@ class WholeBodyFollower:
             # and the rows it violates (see FollowerConfig.warm_start).
             warm = jax.tree_util.tree_map(jnp.zeros_like, warm)
         res = hqp.solve(levels, warm_start=warm, max_iter=c.max_iter, fast_path=c.fast_path,
-                        compact=c.compact, fast_iters=c.fast_iters, block_rank=c.block_rank)
+                        compact=c.compact, fast_iters=c.fast_iters, block_rank=c.block_rank,
+                        batch_stop=c.batch_stop)
         x = red.x0 + red.N @ res.x if red is not None else res.x
         tau_qp = x[T.TAU]
         ok = (res.status != hqp.STATUS_NUMERICAL) & jnp.all(jnp.isfinite(x))

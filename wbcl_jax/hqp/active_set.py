@@ -44,6 +44,13 @@ class LevelParams(NamedTuple):
     # where cond runs one branch: unbatched. Under vmap a batched cond runs both, so the batched
     # solver leaves it off (cascade.solve picks the variant per call; see there).
     reuse: bool = False
+    # Batched builds only (set by cascade.solve on the vmapped copy): the name of the vmap axis
+    # over the batch, and the fraction of the batch that may still be iterating when the level
+    # stops. Under vmap a level otherwise runs as long as its slowest member; with ``batch_stop``
+    # it stops once at most floor(batch_stop * batch) members are still running, and those return
+    # their current iterate (feasible for the hard rows, status 1, as at the iteration cap).
+    batch_axis: str | None = None
+    batch_stop: float = 0.0
 
 
 def _objective(A, b, D, f, x):
@@ -273,6 +280,28 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
 
     st = LevelState(x, slots, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), jnp.int32),
                     jnp.zeros((), bool), cache)
-    st = jax.lax.while_loop(cond, body, st)
+    if params.batch_axis is not None and params.batch_stop > 0.0:
+        st = _batch_while(cond, body, st, params.batch_axis, params.batch_stop)
+    else:
+        st = jax.lax.while_loop(cond, body, st)
     status = jnp.where(st.done, st.status, STATUS_MAX_ITER)
     return st.x, st.slots, st.it, status
+
+
+def _batch_while(cond, body, st, axis, stop):
+    """``lax.while_loop(cond, body, st)`` for one member of a batch vmapped over ``axis``, except
+    that the loop ends for the whole batch once at most ``floor(stop * batch)`` members still
+    satisfy ``cond``. The predicate is the same for every member (a ``psum``), so each member's
+    body applies only while its own ``cond`` holds: what ``vmap`` of a while loop does itself."""
+    n = jax.lax.psum(1, axis)
+    allowed = jnp.floor(stop * n).astype(jnp.int32)
+
+    def go(st):
+        return jax.lax.psum(cond(st).astype(jnp.int32), axis) > allowed
+
+    def step(st):
+        run = cond(st)
+        new = body(st)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(run, a, b), new, st)
+
+    return jax.lax.while_loop(go, step, st)

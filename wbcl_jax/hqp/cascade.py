@@ -68,6 +68,11 @@ class HQPResult(NamedTuple):
         return HQPWarmStart(tuple(self.active), tuple(vk > 0 for vk in self.v), self.working)
 
 
+# The vmap axis of the batched solver copy (``_by_batching``, ``_fast_or_full``): ``batch_stop``
+# counts the members still iterating over it.
+BATCH_AXIS = "hqp_batch"
+
+
 def default_params(dtype, nx: int, max_iter=None, tol=None, reg=None, rank_tol=None):
     """Tolerances by precision. float64: close to the exact lexicographic optimum; float32: the
     proximal weight must stay well above rounding (normal equations square the condition)."""
@@ -117,7 +122,7 @@ def _warm_masks(warm_start, tasks, mi):
 def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = None,
           tol: Optional[float] = None, reg: Optional[float] = None, rank_tol: Optional[float] = None,
           min_norm: bool = True, fast_path: bool = False, compact=0.25,
-          fast_iters: int = 0, block_rank: Optional[bool] = None) -> HQPResult:
+          fast_iters: int = 0, block_rank: Optional[bool] = None, batch_stop: float = 0.0) -> HQPResult:
     """Solve the hierarchy ``tasks`` (highest priority first). Pure; shapes fixed at trace time;
     works under ``jit``/``vmap``; the dtype follows the inputs.
 
@@ -136,7 +141,12 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     ``block_rank``: add each level's equality rows to the held basis as one block
     (``linalg.append_rows_block``: one ``eigh``, fewer sequential kernels) instead of row by row
     by Gram-Schmidt; None: the block off the CPU (where it measured slower, docs/hqp.md), on
-    elsewhere, decided by ``jax.default_backend()`` at trace time.
+    elsewhere, decided by ``jax.default_backend()`` at trace time. ``batch_stop``: under ``vmap``,
+    end each level's active-set loop once at most this fraction of the batch is still iterating
+    (instead of when the slowest member is done); the members cut off keep their current
+    iterate, feasible for the hard rows, with status 1 as at ``max_iter``. 0 (default): exact;
+    unbatched solves ignore it. A cost knob for training batches, where a level's time on the
+    GPU is its slowest member's iteration count (docs/hqp.md).
     """
     tasks = list(tasks)
     if not tasks:
@@ -173,7 +183,11 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     # Two builds of the same solver: unbatched, each level keeps its last factorisation while the
     # working set and hinge pattern stay the same (lax.cond, exact); batched (under vmap a cond
     # runs both branches) it refactorises every step, as before. ``_by_batching`` picks per call.
-    core_b = functools.partial(_solve_padded, params=params, rank_tol=rank_tol, min_norm=min_norm,
+    batch_stop = float(batch_stop)
+    if not 0.0 <= batch_stop < 1.0:
+        raise ValueError(f"batch_stop must be in [0, 1), got {batch_stop}")
+    params_b = params._replace(batch_axis=BATCH_AXIS, batch_stop=batch_stop) if batch_stop > 0 else params
+    core_b = functools.partial(_solve_padded, params=params_b, rank_tol=rank_tol, min_norm=min_norm,
                                has_warm=warm is not None, block_rank=block_rank)
     core_u = functools.partial(_solve_padded, params=params._replace(reuse=True), rank_tol=rank_tol,
                                min_norm=min_norm, has_warm=warm is not None, block_rank=block_rank)
@@ -206,7 +220,8 @@ def _by_batching(core_u, core_b):
     @run.def_vmap
     def _rule(axis_size, in_batched, *args):
         # Unbatched arguments stay unbatched (in_axes None): the same program plain vmap gave.
-        out = jax.vmap(core_b, in_axes=tuple(0 if bt else None for bt in in_batched), axis_size=axis_size)(*args)
+        out = jax.vmap(core_b, in_axes=tuple(0 if bt else None for bt in in_batched), axis_size=axis_size,
+                       axis_name=BATCH_AXIS)(*args)
         return out, tuple(True for _ in out)
 
     return run
@@ -226,7 +241,7 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
 
     def fast(A, b, em, D, f, im, wa, wv, wr):
         x, ok, rank = equality_cascade(A, b, D, f, im, rank_tol, neqs)
-        shapes = jax.eval_shape(core_b, A, b, em, D, f, im, wa, wv, wr)
+        shapes = jax.eval_shape(core_u, A, b, em, D, f, im, wa, wv, wr)
         zeros = [jnp.zeros(s.shape, s.dtype) for s in shapes]
         zeros[0] = x.astype(shapes[0].dtype)
         zeros[5] = rank.astype(shapes[5].dtype)
@@ -235,7 +250,7 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
     def guessed(A, b, em, D, f, im, wa, wv, wr):
         x, ok, rank, working, _ = guessed_cascade(A, b, D, f, im, rank_tol, params, fast_iters,
                                                   (wr, wv), neqs)
-        shapes = jax.eval_shape(core_b, A, b, em, D, f, im, wa, wv, wr)
+        shapes = jax.eval_shape(core_u, A, b, em, D, f, im, wa, wv, wr)
         out = [jnp.zeros(s.shape, s.dtype) for s in shapes]
         out[0] = x.astype(shapes[0].dtype)
         out[5] = rank.astype(shapes[5].dtype)
@@ -267,7 +282,7 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
             res, ok = jax.lax.cond(jnp.all(ok), lambda: (res, ok), with_guess)
 
         def with_full():
-            full = jax.vmap(core_b)(*args)
+            full = jax.vmap(core_b, axis_name=BATCH_AXIS)(*args)
             pick = lambda r, c: jnp.where(ok.reshape((-1,) + (1,) * (r.ndim - 1)), r, c)  # noqa: E731
             return tuple(pick(r, c) for r, c in zip(res, full))
 
@@ -280,7 +295,7 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
             def run():
                 # Fill with a refused problem: duplicates solve the same inputs, write the same values.
                 idx = jnp.nonzero(~ok, size=K, fill_value=jnp.argmax(~ok))[0]
-                full = jax.vmap(core_b)(*[a[idx] for a in args])
+                full = jax.vmap(core_b, axis_name=BATCH_AXIS)(*[a[idx] for a in args])
                 return tuple(r.at[idx].set(c) for r, c in zip(res, full))
             return run
 
