@@ -119,6 +119,10 @@ def test_config_validation_errors(robot, tmp_path):
         with pytest.raises(ValueError, match="block_rank"):
             config_from_dict({"block_rank": bad})
     assert config_from_dict({"block_rank": True}).block_rank is True
+    for bad in (-0.1, 1.0, True, "0.1"):
+        with pytest.raises(ValueError, match="batch_stop"):
+            config_from_dict({"batch_stop": bad})
+    assert config_from_dict({"batch_stop": 0.05}).batch_stop == 0.05
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"friction": 0.3}))
     with pytest.raises(ValueError, match="'friction'"):

@@ -488,6 +488,70 @@ def test_iteration_bound_reports_status_and_keeps_feasibility(padded):
     assert np.all(np.isfinite(np.asarray(r.x)))
 
 
+def test_batch_stop_cuts_off_at_most_its_share(padded, results_f64):
+    """Under vmap, ``batch_stop`` ends a level once at most floor(stop * batch) members are still
+    iterating: per level at most that many are cut off (status 1), the members never cut off
+    get exactly the full solve's answer, the levels above a member's first cut level keep their
+    exact slacks, and the batch runs fewer iterations than to its slowest member."""
+    B, stop = 40, 0.1
+    allowed = int(np.floor(stop * B))
+    exact = jax.tree_util.tree_map(lambda a: a[:B], results_f64["small"])
+    fn = jax.jit(jax.vmap(lambda *a: solve([Task(*[x[k] for x in a]) for k in range(a[0].shape[0])],
+                                           batch_stop=stop)))
+    with x64():
+        args = [np.stack([padded["small"][i][j] for i in range(B)]) for j in range(6)]
+        r = jax.tree_util.tree_map(np.asarray, fn(*args))
+    assert np.all(exact.level_status == 0)  # the full solve converges everywhere: cut-offs are the stop's
+    cut = r.level_status == 1
+    assert cut.any(), "the stop never acted: the test would not exercise it"
+    assert np.all(cut.sum(axis=0) <= allowed)
+    assert np.all(np.isfinite(r.x)) and not np.any(r.level_status == 2)
+    never = ~cut.any(axis=1) & (r.status == 0)
+    assert never.sum() >= B - SMALL[0] * allowed
+    np.testing.assert_allclose(r.x[never], exact.x[never], rtol=1e-9, atol=1e-9)
+    for i in np.nonzero(~never)[0]:
+        first = int(np.argmax(cut[i])) if cut[i].any() else SMALL[0]
+        for k in range(first):
+            for a, e in ((r.w[k][i], exact.w[k][i]), (r.v[k][i], exact.v[k][i])):
+                assert abs(np.linalg.norm(a) - np.linalg.norm(e)) <= 1e-6 * (1 + np.linalg.norm(e)), (i, k)
+    # What the stop is for: the batch's loop lengths (its slowest member per level) are shorter.
+    assert r.iterations.max(axis=0).sum() < exact.iterations.max(axis=0).sum()
+
+
+def test_batch_stop_counts_only_the_fast_paths_refusals(padded, results_f64):
+    """With the fast path, the active set runs on the problems it refused (gathered into a
+    sub-batch padded with copies): ``batch_stop``'s fraction is of those problems, fillers and
+    fast-answered ones not counted."""
+    B, stop, n_ref = 40, 0.25, 7                           # compact 0.25: a sub-batch of 10, 3 fillers
+    fast_fn = jax.jit(jax.vmap(functools.partial(_one, fast=True)))
+    with x64():
+        args_all = [np.stack([padded["small"][i][j] for i in range(160)]) for j in range(6)]
+        refused = np.concatenate([np.asarray(fast_fn(*[a[s:s + 40] for a in args_all]).iterations).sum(1)
+                                  for s in range(0, 160, 40)]) > 0
+        pick = np.concatenate([np.nonzero(refused)[0][:n_ref], np.nonzero(~refused)[0][:B - n_ref]])
+        assert len(pick) == B and refused[pick].sum() == n_ref
+        args = [a[pick] for a in args_all]
+        fn = jax.jit(jax.vmap(lambda *a: solve([Task(*[x[k] for x in a]) for k in range(a[0].shape[0])],
+                                               fast_path=True, compact=0.25, batch_stop=stop)))
+        r = jax.tree_util.tree_map(np.asarray, fn(*args))
+    exact_x = np.asarray(results_f64["small"].x)[pick]
+    cut = r.level_status == 1
+    assert cut.any()
+    assert np.all(cut.sum(axis=0) <= int(np.floor(stop * n_ref)))
+    ok = ~cut.any(axis=1)
+    np.testing.assert_allclose(r.x[ok], exact_x[ok], rtol=1e-8, atol=1e-8)
+
+
+def test_batch_stop_is_ignored_unbatched(padded, results_f64):
+    one = jax.jit(lambda *a: solve([Task(*[x[k] for x in a]) for k in range(a[0].shape[0])], batch_stop=0.5))
+    with x64():
+        for i in range(3):
+            r = jax.tree_util.tree_map(np.asarray, one(*[jnp.asarray(x) for x in padded["small"][i]]))
+            np.testing.assert_allclose(r.x, results_f64["small"].x[i], rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="batch_stop"):
+        solve([Task(*[jnp.asarray(x[0]) for x in padded["small"][0]])], batch_stop=1.0)
+
+
 def test_masked_rows_equal_removed_rows():
     rng = np.random.default_rng(5)
     nx = 7

@@ -109,7 +109,7 @@ class LevelState(NamedTuple):
     cache: object = None    # params.reuse: ((H, EQPFactor), slots, soft) of the last factorisation, else None
 
 
-def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=None):
+def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=None, weight=None):
     """Solve one level from the feasible point ``x``.
 
     ``N``: projector onto null(E) of the held equalities. ``G`` (m, nx) unit-norm hard rows,
@@ -117,6 +117,8 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
     (independent hard rows tight at ``x``). ``A, b, D, f``: this level, masked rows zeroed.
     ``warm``: optional ``(slots0, soft0)``: a guessed working set and hinge pattern, tried once as
     a jump and kept only if it is feasible, well posed and does not increase the objective.
+    ``weight`` (``params.batch_stop`` only): whether this member counts towards the batch's
+    fraction (a padded sub-batch's fillers do not); None: it does.
     Returns ``(x, slots, iterations, status)``.
     """
     dtype = x.dtype
@@ -281,23 +283,24 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
     st = LevelState(x, slots, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), jnp.int32),
                     jnp.zeros((), bool), cache)
     if params.batch_axis is not None and params.batch_stop > 0.0:
-        st = _batch_while(cond, body, st, params.batch_axis, params.batch_stop)
+        st = _batch_while(cond, body, st, params.batch_axis, params.batch_stop, weight)
     else:
         st = jax.lax.while_loop(cond, body, st)
     status = jnp.where(st.done, st.status, STATUS_MAX_ITER)
     return st.x, st.slots, st.it, status
 
 
-def _batch_while(cond, body, st, axis, stop):
+def _batch_while(cond, body, st, axis, stop, weight=None):
     """``lax.while_loop(cond, body, st)`` for one member of a batch vmapped over ``axis``, except
-    that the loop ends for the whole batch once at most ``floor(stop * batch)`` members still
-    satisfy ``cond``. The predicate is the same for every member (a ``psum``), so each member's
-    body applies only while its own ``cond`` holds: what ``vmap`` of a while loop does itself."""
-    n = jax.lax.psum(1, axis)
-    allowed = jnp.floor(stop * n).astype(jnp.int32)
+    that the loop ends for the whole batch once at most ``floor(stop * n)`` of the ``n`` counted
+    members (``weight``; None: all) still satisfy ``cond``. Uncounted members run while a counted
+    one does. The predicate is the same for every member (a ``psum``), so each member's body
+    applies only while its own ``cond`` holds: what ``vmap`` of a while loop does itself."""
+    w = jnp.ones((), jnp.int32) if weight is None else jnp.asarray(weight).astype(jnp.int32)
+    allowed = jnp.floor(stop * jax.lax.psum(w, axis)).astype(jnp.int32)
 
     def go(st):
-        return jax.lax.psum(cond(st).astype(jnp.int32), axis) > allowed
+        return jax.lax.psum(cond(st).astype(jnp.int32) * w, axis) > allowed
 
     def step(st):
         run = cond(st)

@@ -282,7 +282,8 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
             res, ok = jax.lax.cond(jnp.all(ok), lambda: (res, ok), with_guess)
 
         def with_full():
-            full = jax.vmap(core_b, axis_name=BATCH_AXIS)(*args)
+            # batch_stop counts the problems whose answer is used: those the fast path refused.
+            full = jax.vmap(core_b, axis_name=BATCH_AXIS)(*args, ~ok)
             pick = lambda r, c: jnp.where(ok.reshape((-1,) + (1,) * (r.ndim - 1)), r, c)  # noqa: E731
             return tuple(pick(r, c) for r, c in zip(res, full))
 
@@ -295,7 +296,8 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
             def run():
                 # Fill with a refused problem: duplicates solve the same inputs, write the same values.
                 idx = jnp.nonzero(~ok, size=K, fill_value=jnp.argmax(~ok))[0]
-                full = jax.vmap(core_b, axis_name=BATCH_AXIS)(*[a[idx] for a in args])
+                real = jnp.arange(K) < n_bad                # the fillers do not count for batch_stop
+                full = jax.vmap(core_b, axis_name=BATCH_AXIS)(*[a[idx] for a in args], real)
                 return tuple(r.at[idx].set(c) for r, c in zip(res, full))
             return run
 
@@ -308,9 +310,11 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
     return fast_or_full
 
 
-def _solve_padded(A, b, em, D, f, im, wa, wv, wr, *, params, rank_tol, min_norm, has_warm, block_rank=False):
+def _solve_padded(A, b, em, D, f, im, wa, wv, wr, weight=None, *, params, rank_tol, min_norm, has_warm,
+                  block_rank=False):
     """The active-set cascade on the padded stack; returns
-    ``(x, iterations, final_iterations, status, level_status, rank, working)``."""
+    ``(x, iterations, final_iterations, status, level_status, rank, working)``. ``weight``: see
+    ``active_set.solve_level`` (batched copies with ``batch_stop`` only)."""
     L, mi, nx = D.shape
     dtype = A.dtype
     dn = jnp.linalg.norm(D, axis=-1)                       # (L, mi)
@@ -326,7 +330,7 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, *, params, rank_tol, min_norm,
         if warm is not None:
             rows = wrk & hmask
             lw = (jnp.nonzero(rows, size=ns, fill_value=-1)[0].astype(jnp.int32), wvk & imk)
-        x, slots, it, st = solve_level(x, N, G, h, hmask, slots, Ak, bk, Dk, fk, params, lw)
+        x, slots, it, st = solve_level(x, N, G, h, hmask, slots, Ak, bk, Dk, fk, params, lw, weight)
         ws = _slot_mask(slots, L * mi)
         # Freeze: this level's rows become hard, relaxed by their optimal slacks.
         vk = jnp.maximum(Dk @ x - fk, 0.0)
@@ -374,7 +378,7 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, *, params, rank_tol, min_norm,
         zD = jnp.zeros((1, nx), dtype)
         p_final = params._replace(reg=0.0)                 # the identity objective is already strictly convex
         x, slots, final_it, final_st = solve_level(x, N, G, h, hmask, slots, I, jnp.zeros(nx, dtype),
-                                                   zD, jnp.zeros(1, dtype), p_final, lw)
+                                                   zD, jnp.zeros(1, dtype), p_final, lw, weight)
 
     working = jnp.concatenate([working, _slot_mask(slots, L * mi)[None]])
     status = jnp.maximum(jnp.max(lstat), final_st).astype(jnp.int32)
