@@ -94,8 +94,8 @@ class FollowerConfig:
     # Under vmap (training), end each level's active-set loop once at most this fraction of the
     # batch is still iterating; those envs keep their current iterate (feasible for the levels
     # above, status 1, as at max_iter). A level's GPU time is its slowest env's iteration count,
-    # and the count has a long tail (flat_pd under kp 1000 / kd 60, 5120 solves, 128 a batch,
-    # max_iter 12: 38.6 batch-max iterations a solve over the levels, 28.6 with 0.05; docs/hqp.md).
+    # and the count has a long tail (flat_pd under kp 1000 / kd 60, 5120 solves, 512 a batch,
+    # max_iter 12: 42.9 batch-max iterations a solve over the levels, 30.4 with 0.05; docs/hqp.md).
     # 0: every env runs to convergence or max_iter. Single solves (deployment) ignore it.
     batch_stop: float = 0.0
     # Joint impedance around the solve's own predicted motion while its torque is held between
