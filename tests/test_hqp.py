@@ -523,11 +523,10 @@ def test_batch_stop_counts_only_the_fast_paths_refusals(padded, results_f64):
     sub-batch padded with copies): ``batch_stop``'s fraction is of those problems, fillers and
     fast-answered ones not counted."""
     B, stop, n_ref = 40, 0.25, 7                           # compact 0.25: a sub-batch of 10, 3 fillers
-    fast_fn = jax.jit(jax.vmap(functools.partial(_one, fast=True)))
+    # The fast-path solve the other fast-path tests compiled (same chunks): who it refuses.
+    refused = solve_batch(padded["small"][:160], "f64", fast=True).iterations.sum(axis=1) > 0
     with x64():
         args_all = [np.stack([padded["small"][i][j] for i in range(160)]) for j in range(6)]
-        refused = np.concatenate([np.asarray(fast_fn(*[a[s:s + 40] for a in args_all]).iterations).sum(1)
-                                  for s in range(0, 160, 40)]) > 0
         pick = np.concatenate([np.nonzero(refused)[0][:n_ref], np.nonzero(~refused)[0][:B - n_ref]])
         assert len(pick) == B and refused[pick].sum() == n_ref
         args = [a[pick] for a in args_all]

@@ -38,14 +38,11 @@ def mjx_model(mj_model: mujoco.MjModel) -> mjx.Model:
     """The MJX model the env steps: ``mj_model`` with sensors disabled (``mjDSBL_SENSOR``). The env
     reads the state, never ``sensordata``, and the IMU's accelerometer alone costs MJX an extra
     RNE pass every physics step (bare mjx.step, 2-core CPU: 15 % fewer HLO ops; 256 envs 30.9-33.4k
-    against 29.0-29.4k steps/s, 128 envs within noise; the dynamics are unchanged). ``mj_model``
-    itself is left as it was."""
-    flags = int(mj_model.opt.disableflags)
-    mj_model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-    try:
-        return mjx.put_model(mj_model)
-    finally:
-        mj_model.opt.disableflags = flags
+    against 29.0-29.4k steps/s, 128 envs within noise; the dynamics are unchanged). The flag is set
+    on the MJX model's options, so ``mj_model`` is not touched."""
+    mx = mjx.put_model(mj_model)
+    return mx.replace(opt=mx.opt.replace(disableflags=mx.opt.disableflags | mujoco.mjtDisableBit.mjDSBL_SENSOR))
+
 
 OBS_SIZE = 64
 PRIV_SIZE = 76
