@@ -167,7 +167,6 @@ def _append_block_main(Q, rank, rows, mask, tau):
     na = jnp.linalg.norm(a, axis=-1)
     an = a / jnp.where(na > tiny, na, 1.0)[:, None]
     B = an - (an @ Q) @ Q.T                                                 # (m, nx): outside span(Q)
-    B = B - (B @ Q) @ Q.T
     lam, V = jnp.linalg.eigh(B @ B.T)                                       # ascending: kept ones last
     lam, V = lam[::-1], V[:, ::-1]                                          # kept ones first
     keep = lam > jnp.maximum(tau * tau, 100.0 * jnp.finfo(dtype).eps)
