@@ -226,8 +226,17 @@ def main():
     res["latency"] = dict(n=n_lat, jax_f64_median_us=1e6 * float(np.median(ts)), jax_f64_p90_us=1e6 * float(np.percentile(ts, 90)),
                           jax_f32_median_us=1e6 * float(np.median(ts32)),
                           daqp_cascade_median_us=1e6 * float(np.median(td)), daqp_cascade_p90_us=1e6 * float(np.percentile(td, 90)))
+    # Lexicographic order decides which answer is better: at the first level where the two differ
+    # (by more than 1e-7 relative), the lower slack norm. The DAQP cascade's regularisation and
+    # slack margins (1e-9) can buy a lower slack further down for a higher one above.
+    ours_first = daqp_first = 0
+    for a, b in zip(n64, nd):
+        d = np.nonzero(np.abs(a - b) > 1e-7 * (1 + b))[0]
+        if len(d):
+            ours_first += int(a[d[0]] < b[d[0]]); daqp_first += int(a[d[0]] > b[d[0]])
     res["accuracy"] = dict(
         f64_vs_daqp_max_rel=float(np.max(np.abs(n64 - nd) / (1 + nd))),
+        f64_vs_daqp_first_difference_lower=dict(ours=ours_first, daqp=daqp_first, of=len(n64)),
         f32_vs_f64_max_rel=float(np.max(np.abs(n32 - n64) / (1 + n64))),
         f32_vs_f64_x_max_rel=float(max(np.max(np.abs(a - b)) / (1 + np.max(np.abs(b))) for a, b in zip(xs32, xs64))),
         mean_level_norms_f64=n64.mean(0).tolist())
@@ -241,6 +250,8 @@ def main():
     print("\n| accuracy (level slack norms, max relative) | value |")
     print("| --- | --- |")
     print(f"| float64 vs DAQP cascade | {A['f64_vs_daqp_max_rel']:.2e} |")
+    lo = A["f64_vs_daqp_first_difference_lower"]
+    print(f"| first level that differs (> 1e-7 rel.): lower slack ours / DAQP's, of {lo['of']} | {lo['ours']} / {lo['daqp']} |")
     print(f"| float32 vs float64 | {A['f32_vs_f64_max_rel']:.2e} |")
     print(f"| float32 vs float64, x (max abs / (1+max abs)) | {A['f32_vs_f64_x_max_rel']:.2e} |")
     write_json(args.out, res)

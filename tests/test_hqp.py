@@ -680,3 +680,41 @@ def test_block_rank_update_completes_what_the_gram_cannot_resolve():
     Qb, rb = jax.jit(jax.vmap(lambda rows: append_rows_block(Q0, r0, rows, mask, tau)))(
         jnp.asarray(np.stack([rows_ind, rows_dep])))
     assert np.asarray(rb).tolist() == [3, 2]
+
+
+def test_working_set_hash_is_a_set_hash():
+    from wbcl_jax.hqp.active_set import _set_hash
+    h = lambda s: int(_set_hash(jnp.asarray(s, jnp.int32)))
+    assert h([3, 7, -1, 12]) == h([12, -1, 7, 3]) == h([-1, 12, 3, 7])   # order and empty slots do not matter
+    keys = {h([3, 7, -1, 12]), h([3, 7, -1, -1]), h([3, 8, -1, 12]), h([-1, -1, -1, -1]), h([0, -1, -1, -1])}
+    assert len(keys) == 5                                                # other sets, other keys
+    assert 0 not in keys                                                 # 0 marks an unused memory entry
+
+
+def test_warm_started_follower_batches_do_not_cycle():
+    """Warm-started float32 batches of the follower-sized benchmark problem (benchmarks/bench_hqp.py:
+    60 variables, 4 levels, the next control step from the previous one's working sets). At
+    degenerate vertices the rounded multipliers' signs made a level's working set cycle through
+    zero-length steps (add row a, drop row b, add b, drop a, ...) until the iteration bound
+    (on the dev CPU 5 of these 256 members ran 195-384 iterations; the other members'
+    answers are unchanged by the cycle check). A working set repeated at the same x now ends the
+    level there (status 1), so no level reaches its bound of 3 nx + 10."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_hqp import follower_problem, perturb, stack
+
+    def to32(problems):
+        return [tuple(jnp.asarray(a, jnp.float32) if a.dtype != bool else jnp.asarray(a) for a in lv)
+                for lv in stack(problems)]
+
+    cold = jax.jit(jax.vmap(lambda lv: solve([Task(*l) for l in lv])))
+    warm = jax.jit(jax.vmap(lambda lv, ws: solve([Task(*l) for l in lv], warm_start=ws)))
+    cap = 3 * 60 + 10
+    for seed in (0, 1):
+        rng = np.random.default_rng(seed)
+        prev = [follower_problem(rng) for _ in range(128)]
+        nxt = [perturb(p, rng) for p in prev]
+        r = jax.tree_util.tree_map(np.asarray, warm(to32(nxt), cold(to32(prev)).warm))
+        assert np.all(np.isfinite(r.x)) and not np.any(r.status == 2)
+        assert r.iterations.max() < cap and r.final_iterations.max() < cap, (seed, r.iterations.max(axis=0))

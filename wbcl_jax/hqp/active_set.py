@@ -106,6 +106,8 @@ class LevelState(NamedTuple):
     done: jnp.ndarray
     status: jnp.ndarray
     stall: jnp.ndarray
+    key: jnp.ndarray        # () uint32: hash of the working set (``_set_hash``), kept incrementally
+    seen: jnp.ndarray       # (CYCLE_MEMORY,) uint32: working-set hashes since x last moved (0: unused)
     cache: object = None    # params.reuse: ((H, EQPFactor), slots, soft) of the last factorisation, else None
 
 
@@ -275,19 +277,51 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         slots_drop = slots.at[j_drop].set(-1)
         slots_new = jnp.where(drop, slots_drop, jnp.where(step, slots_add, slots))
         full = step & blocked & ~free[j_free]          # more active rows than slots: cannot happen in exact arithmetic
-        done = ~finite | (stationary & ~drop) | full
-        status = jnp.where(~finite | full, STATUS_NUMERICAL, st.status)
-        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop,
+        # Cycling: returning, at the same x, to a working set already tried there. Exact
+        # arithmetic rules it out; at a degenerate vertex the rounded multipliers' signs do it
+        # (zero-length steps: add row a, drop b, add b, drop a, ...), and the loop then runs to
+        # max_iter, holding a whole vmapped batch with it. It ends the level at x (feasible,
+        # status 1, as at the bound).
+        added = ~drop & step & blocked & free[j_free]
+        key = st.key + jnp.where(added, _row_hash(j_blk), 0) - jnp.where(drop, _row_hash(slots[j_drop]), 0)
+        moved = ts > 0
+        cycle = (drop | added) & ~moved & jnp.any(st.seen == key)
+        seen = jnp.where(moved, jnp.zeros_like(st.seen), st.seen)
+        seen = jnp.concatenate([key[None], seen[:-1]])
+        done = ~finite | (stationary & ~drop) | full | cycle
+        status = jnp.where(~finite | full, STATUS_NUMERICAL, jnp.where(cycle, STATUS_MAX_ITER, st.status))
+        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop, key, seen,
                           None if F is None else (F, slots, soft))
 
+    key0 = _set_hash(slots)
+    seen0 = jnp.zeros(CYCLE_MEMORY, jnp.uint32).at[0].set(key0)
     st = LevelState(x, slots, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), jnp.int32),
-                    jnp.zeros((), bool), cache)
+                    jnp.zeros((), bool), key0, seen0, cache)
     if params.batch_axis is not None and params.batch_stop > 0.0:
         st = _batch_while(cond, body, st, params.batch_axis, params.batch_stop, weight)
     else:
         st = jax.lax.while_loop(cond, body, st)
     status = jnp.where(st.done, st.status, STATUS_MAX_ITER)
     return st.x, st.slots, st.it, status
+
+
+CYCLE_MEMORY = 8  # working sets remembered at one x: detects cycles of up to this period
+
+
+def _row_hash(row):
+    """uint32 mix of a row index (murmur3's finaliser); a set's hash is the sum (mod 2^32) of its
+    rows', so adding or dropping one row updates it in O(1), with no reduction in the iteration."""
+    h = jnp.asarray(row).astype(jnp.uint32) + jnp.uint32(0x9E3779B9)
+    h = (h ^ (h >> 16)) * jnp.uint32(0x85EBCA6B)
+    h = (h ^ (h >> 13)) * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def _set_hash(slots):
+    """() uint32: an order-independent hash of the set of rows in ``slots`` (-1 = empty), offset
+    by 1 so that the empty set differs from the 0 of an unused memory entry."""
+    h = jnp.where(slots >= 0, _row_hash(jnp.maximum(slots, 0)), 0)
+    return jnp.sum(h, dtype=jnp.uint32) + jnp.uint32(1)
 
 
 def _batch_while(cond, body, st, axis, stop, weight=None):
