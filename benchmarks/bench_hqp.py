@@ -76,6 +76,12 @@ def stack(problems):
     return [tuple(np.stack([p[k][j] for p in problems]) for j in range(6)) for k in range(L)]
 
 
+def as_float32(levels):
+    """Per-level (A, b, D, f, em, im) numpy tuples as JAX arrays, floats in float32, masks kept bool."""
+    import jax.numpy as jnp
+    return [tuple(jnp.asarray(a) if a.dtype == bool else jnp.asarray(a, jnp.float32) for a in lv) for lv in levels]
+
+
 def make_solver(jax, warm):
     from wbcl_jax.hqp import Task, solve
 
@@ -179,8 +185,7 @@ def main():
         tb = time.perf_counter()
         prev = [follower_problem(rng) for _ in range(B)]
         nxt = [perturb(p, rng) for p in prev]
-        lp = [tuple(jnp.asarray(a, jnp.float32) if a.dtype != bool else jnp.asarray(a) for a in lv) for lv in stack(prev)]
-        ln = [tuple(jnp.asarray(a, jnp.float32) if a.dtype != bool else jnp.asarray(a) for a in lv) for lv in stack(nxt)]
+        lp, ln = as_float32(stack(prev)), as_float32(stack(nxt))
         tc0 = time.perf_counter(); r_prev = cold_fn(lp); jax.block_until_ready(r_prev); first = time.perf_counter() - tc0
         t_cold, r_cold = timeit(cold_fn, ln, reps=reps)
         ws = r_prev.warm
@@ -212,7 +217,7 @@ def main():
             t1 = time.perf_counter(); r = f64(a); jax.block_until_ready(r); ts.append(time.perf_counter() - t1)
             xs64.append(np.asarray(r.x))
         f32 = jax.jit(lambda lv: solve([Task(*l) for l in lv]))
-        args32 = [[tuple(jnp.asarray(a, jnp.float32) if a.dtype != bool else jnp.asarray(a) for a in lv) for lv in p] for p in probs]
+        args32 = [as_float32(p) for p in probs]
         xs32 = [np.asarray(f32(a).x, np.float64) for a in args32]
         f32(args32[0]); ts32 = []
         for a in args32:

@@ -702,19 +702,14 @@ def test_warm_started_follower_batches_do_not_cycle():
     import sys
     from pathlib import Path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from bench_hqp import follower_problem, perturb, stack
+    from bench_hqp import as_float32, follower_problem, make_solver, perturb, stack
 
-    def to32(problems):
-        return [tuple(jnp.asarray(a, jnp.float32) if a.dtype != bool else jnp.asarray(a) for a in lv)
-                for lv in stack(problems)]
-
-    cold = jax.jit(jax.vmap(lambda lv: solve([Task(*l) for l in lv])))
-    warm = jax.jit(jax.vmap(lambda lv, ws: solve([Task(*l) for l in lv], warm_start=ws)))
+    cold, warm = make_solver(jax, False), make_solver(jax, True)    # the benchmark's own batched solves
     cap = 3 * 60 + 10
     for seed in (0, 1):
         rng = np.random.default_rng(seed)
         prev = [follower_problem(rng) for _ in range(128)]
         nxt = [perturb(p, rng) for p in prev]
-        r = jax.tree_util.tree_map(np.asarray, warm(to32(nxt), cold(to32(prev)).warm))
+        r = jax.tree_util.tree_map(np.asarray, warm(as_float32(stack(nxt)), cold(as_float32(stack(prev))).warm))
         assert np.all(np.isfinite(r.x)) and not np.any(r.status == 2)
         assert r.iterations.max() < cap and r.final_iterations.max() < cap, (seed, r.iterations.max(axis=0))
