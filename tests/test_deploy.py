@@ -26,7 +26,8 @@ import pytest
 from wbcl_jax import robot as robot_lib
 from wbcl_jax.deploy import config as dcfg
 from wbcl_jax.deploy import export as dexport
-from wbcl_jax.deploy.controllers import (ConstantPolicy, PolicyController, StandController, fuse_contacts,
+from wbcl_jax.deploy.controllers import (ConstantPolicy, PolicyController, StandController, StatePacking,
+                                         fuse_contacts,
                                          policy_source)
 from wbcl_jax.deploy.interface import EpisodeLog, Sensors, run_episode
 from wbcl_jax.deploy.loop import Plant, PlantOptions, Truth
@@ -328,6 +329,32 @@ def test_packed_follower_tick_matches_solve_terms(policy):
         iters += info["iterations"]
     assert iters > 0  # the active-set path ran, not only the fast path
     assert f._tick._cache_size() == 1  # one compile: no retracing per tick
+
+
+def test_state_packing_round_trip():
+    """The follower state packed into (int32, float32) vectors and back is the same pytree, leaf
+    for leaf (dtypes and shapes included, zero-size leaves too); other dtypes are refused."""
+    from wbcl_jax.follower.config import DEPLOYMENT_CONFIG
+    from wbcl_jax.follower.wbc import WholeBodyFollower
+
+    wbc = WholeBodyFollower(robot_lib.robot_spec(robot_lib.load_model("flat")), DEPLOYMENT_CONFIG)
+    st0 = wbc.init_state()
+    rng = np.random.default_rng(0)
+    leaves, treedef = jax.tree_util.tree_flatten(st0)
+    rand = [jnp.asarray(rng.random(a.shape) > 0.5) if a.dtype == bool else
+            jnp.asarray(rng.integers(-5, 1 << 30, a.shape), a.dtype) if a.dtype == jnp.int32 else
+            jnp.asarray(rng.standard_normal(a.shape), a.dtype) for a in leaves]
+    st = jax.tree_util.tree_unflatten(treedef, rand)
+    pk = StatePacking(st0)
+    si, sf = pk.pack(st)
+    assert si.dtype == jnp.int32 and sf.dtype == jnp.float32 and si.ndim == sf.ndim == 1
+    back = pk.unpack(si, sf)
+    assert jax.tree_util.tree_structure(back) == treedef
+    for a, b in zip(jax.tree_util.tree_leaves(back), rand):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(TypeError, match="float64"):
+        StatePacking({"x": np.zeros(3, np.float64)})
 
 
 def test_wbc_stands_the_robot_from_sensors_alone(spec):

@@ -154,32 +154,78 @@ def pack_inputs(terms, target, kp, kd, contact, friction, out: np.ndarray | None
     return out
 
 
-def packed_tick(wbc):
-    """``(buf (PACK_SIZE,) float32, state) -> (out (18 + N_INFO,) float32, new_state)``: one follower
-    tick of ``wbc.solve_terms`` on a packed input, with only what the controller reads as output
-    (torques, friction used, status, iterations, fallback); jit it once. Same computation as
+class StatePacking:
+    """The follower state (a pytree of bool, int32 and float32 arrays) as two flat arrays, int32
+    and float32, fixed by a template state. A jitted call pays per argument and per output
+    (~4 us each on the 2-core dev CPU, docs/deploy.md); the WBC state has 15 leaves, so the tick
+    carries it packed. ``pack``/``unpack`` are jnp functions, used inside the jitted tick."""
+
+    def __init__(self, template):
+        import jax
+
+        leaves, self.treedef = jax.tree_util.tree_flatten(template)
+        self.specs = []
+        for leaf in leaves:
+            dt = np.dtype(leaf.dtype)
+            if dt not in (np.dtype(bool), np.dtype(np.int32), np.dtype(np.float32)):
+                raise TypeError(f"StatePacking: leaf of dtype {dt} (expected bool, int32 or float32)")
+            self.specs.append((tuple(np.shape(leaf)), dt))
+
+    def pack(self, state):
+        import jax
+        import jax.numpy as jnp
+
+        leaves = jax.tree_util.tree_leaves(state)
+        ints = [jnp.ravel(a).astype(jnp.int32) for a, (_, dt) in zip(leaves, self.specs) if dt != np.float32]
+        flts = [jnp.ravel(a).astype(jnp.float32) for a, (_, dt) in zip(leaves, self.specs) if dt == np.float32]
+        cat = lambda xs, d: jnp.concatenate(xs) if xs else jnp.zeros(0, d)  # noqa: E731
+        return cat(ints, jnp.int32), cat(flts, jnp.float32)
+
+    def unpack(self, si, sf):
+        import jax
+
+        leaves, oi, of = [], 0, 0
+        for shape, dt in self.specs:
+            n = int(np.prod(shape, dtype=int))
+            if dt == np.float32:
+                leaves.append(sf[of:of + n].reshape(shape))
+                of += n
+            else:
+                leaves.append(si[oi:oi + n].reshape(shape).astype(dt))
+                oi += n
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
+def packed_tick(wbc, packing: StatePacking | None = None):
+    """``(buf (PACK_SIZE,) float32, si int32, sf float32) -> (out (18 + N_INFO,) float32, si, sf)``:
+    one follower tick of ``wbc.solve_terms`` on a packed input, with only what the controller reads
+    as output (torques, friction used, status, iterations, fallback) and the follower state packed
+    (``StatePacking``, from ``wbc.init_state()`` unless given); jit it once. Same computation as
     ``solve_terms`` on the unpacked arrays (tests/test_deploy.py compares the two)."""
     import jax.numpy as jnp
 
     from wbcl_jax.dynamics import DynamicsTerms
     from wbcl_jax.follower.base import FollowerInput
 
-    def tick(buf, state):
+    packing = packing if packing is not None else StatePacking(wbc.init_state())
+
+    def tick(buf, si, sf):
         v = {k: buf[sl].reshape(shape) for k, (sl, shape) in _PACK_SLICES.items()}
         terms = DynamicsTerms(**{k: v[k] for k in _TERM_NAMES})
         inp = FollowerInput(target=v["target"], kp=v["kp"], kd=v["kd"], contact=v["contact"], friction=v["friction"])
-        tau, state, sol = wbc.solve_terms(terms, inp, state)
+        tau, state, sol = wbc.solve_terms(terms, inp, packing.unpack(si, sf))
         i = state.info
         info = jnp.stack([jnp.asarray(a).astype(jnp.float32) for a in (sol.mu, i.status, i.iterations, i.fallback)])
-        return jnp.concatenate([tau.astype(jnp.float32), info]), state
+        return (jnp.concatenate([tau.astype(jnp.float32), info]),) + packing.pack(state)
 
     return tick
 
 
 class _LiveWBC:
     """``WholeBodyFollower.solve_terms`` jitted once per config (shared by all controllers), called
-    as one packed tick: the inputs packed into one float32 buffer, the follower state kept as the
-    jitted call's own output arrays, one small output vector pulled back (see ``packed_tick``)."""
+    as one packed tick: the inputs packed into one float32 buffer, the follower state packed into
+    two flat arrays kept as the jitted call's own outputs, one small output vector pulled back (see
+    ``packed_tick``). Three arguments and three outputs instead of 1 + 15 and 1 + 15."""
 
     _cache: dict = {}
 
@@ -191,8 +237,9 @@ class _LiveWBC:
         key = config
         if key not in self._cache:
             wbc = WholeBodyFollower(spec, config)
-            self._cache[key] = (wbc, jax.jit(wbc.solve_terms), jax.jit(packed_tick(wbc)))
-        self.wbc, self._solve, self._tick = self._cache[key]
+            packing = StatePacking(wbc.init_state())
+            self._cache[key] = (wbc, packing, jax.jit(wbc.solve_terms), jax.jit(packed_tick(wbc, packing)))
+        self.wbc, self.packing, self._solve, self._tick = self._cache[key]
         self.config = config
         self.control_dt = config.control_dt
         self.kp, self.kd = config.kp, config.kd
@@ -202,18 +249,22 @@ class _LiveWBC:
         import jax
 
         # On the device once: the ticks then pass back the arrays the jitted call returned.
-        return jax.device_put(self.wbc.init_state())
+        return jax.device_put(self.packing.pack(self.wbc.init_state()))
+
+    def unpack_state(self, state):
+        """The packed state as the follower's own pytree (``WBCState``)."""
+        return self.packing.unpack(*state)
 
     def step(self, terms, target, kp, kd, contact, friction, state):
-        out, state = self._tick(pack_inputs(terms, target, kp, kd, contact, friction, self._buf), state)
+        out, si, sf = self._tick(pack_inputs(terms, target, kp, kd, contact, friction, self._buf), *state)
         out = np.asarray(out)
         info = {"mu": float(out[18]), "status": int(out[19]), "iterations": int(out[20]),
                 "fallback": bool(out[21])}
-        return out[:18].astype(np.float64), info, state
+        return out[:18].astype(np.float64), info, (si, sf)
 
     def step_unpacked(self, terms, target, kp, kd, contact, friction, state):
-        """The same tick through ``jax.jit(solve_terms)`` on separate arrays (the reference the
-        packed tick is tested against)."""
+        """The same tick through ``jax.jit(solve_terms)`` on separate arrays and the unpacked state
+        (the reference the packed tick is tested against); takes and returns the packed state."""
         import jax
 
         from wbcl_jax.follower.base import FollowerInput
@@ -222,11 +273,11 @@ class _LiveWBC:
         inp = FollowerInput(target=np.asarray(target, np.float32), kp=np.asarray(kp, np.float32),
                             kd=np.asarray(kd, np.float32), contact=np.asarray(contact, np.float32),
                             friction=np.asarray(friction, np.float32))
-        tau, state, sol = self._solve(t32, inp, state)
-        i = state.info
+        tau, st, sol = self._solve(t32, inp, self.unpack_state(state))
+        i = st.info
         info = {"mu": float(sol.mu), "status": int(i.status), "iterations": int(i.iterations),
                 "fallback": bool(i.fallback)}
-        return np.asarray(tau, np.float64), info, state
+        return np.asarray(tau, np.float64), info, self.packing.pack(st)
 
 
 class _ExportedWBC:
@@ -240,9 +291,7 @@ class _ExportedWBC:
         return self.exp.init_state()
 
     def step(self, terms, target, kp, kd, contact, friction, state):
-        tau, info, state = self.exp.step(terms, target, kp, kd, contact, friction, state)
-        info.pop("x")
-        return np.asarray(tau, np.float64), info, state
+        return self.exp.step(terms, target, kp, kd, contact, friction, state)
 
 
 def fuse_contacts(p_est, pressure, source: str, threshold: float, scale: float) -> np.ndarray:
@@ -254,7 +303,8 @@ def fuse_contacts(p_est, pressure, source: str, threshold: float, scale: float) 
         return 1.0 / (1.0 + np.exp(-lp))
     if source != "fused":
         raise ValueError(f"contact_source: must be one of {CONTACT_SOURCES}, got {source!r}")
-    p = np.clip(np.asarray(p_est, np.float64), 1e-4, 1 - 1e-4)
+    # minimum/maximum, not np.clip: this runs every 500 Hz tick, and np.clip costs several us more.
+    p = np.minimum(np.maximum(np.asarray(p_est, np.float64), 1e-4), 1 - 1e-4)
     return 1.0 / (1.0 + np.exp(-(np.log(p / (1 - p)) + lp)))
 
 
@@ -424,7 +474,8 @@ class PolicyController:
         t1 = time.perf_counter()
         contact = fuse_contacts(self._e_hat[3:9], sensors.foot_pressure, self.contact_source,
                                 self.pressure_threshold, self.pressure_scale)
-        friction = float(np.clip(self._e_hat[9], *self.friction_range))
+        lo, hi = self.friction_range
+        friction = min(max(float(self._e_hat[9]), lo), hi)
         if self.kind == "wbc":
             tau, info = self._follow(sensors, self._target, contact, friction)
         else:

@@ -11,9 +11,10 @@ period, default pose, method). :class:`ExportedPolicy` loads it with ``jax.expor
 alone: no flax, no brax, no training code. Actions are the distribution's mode (deterministic).
 
 ``export_follower(wbc, "follower.zip")`` does the same for ``WholeBodyFollower.solve_terms`` on
-the C engine's dynamics terms, lowered for the CPU: the configuration (stack, limits, soil,
-friction override) is frozen into the program. Its state (warm-start active sets and counters)
-travels as a flat list of arrays that the caller passes back each tick.
+the C engine's dynamics terms, lowered for the CPU as the controller's packed tick (inputs in one
+float32 vector, ``controllers.pack_inputs``): the configuration (stack, limits, soil, friction
+override) is frozen into the program. Its state (warm-start active sets and counters) travels as
+two flat arrays (int32, float32) that the caller passes back each tick.
 
 Both files are zip archives (``meta.json`` + ``*.jaxexport``), so they can be inspected by hand.
 """
@@ -31,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 POLICY_FORMAT = "wbcl_jax.policy_export/1"
-FOLLOWER_FORMAT = "wbcl_jax.follower_export/1"
+FOLLOWER_FORMAT = "wbcl_jax.follower_export/2"  # /2: the packed tick (inputs and state packed)
 OBS_SIZE = 64
 EST_SIZE = 10
 TERM_FIELDS = ("M", "h", "J", "Jdqd", "foot_pos", "q", "qd", "qvel", "base_rot")
@@ -158,53 +159,38 @@ class ExportedPolicy:
 
 # ---------------------------------------------------------------------------------- follower
 def follower_program(wbc):
-    """``WholeBodyFollower.solve_terms`` on flat arrays: (terms..., inputs..., *state) -> outputs."""
-    from wbcl_jax.dynamics import DynamicsTerms
-    from wbcl_jax.follower.base import FollowerInput
+    """The controller's packed follower tick (``controllers.packed_tick``): ``(buf, si, sf) ->
+    (out, si, sf)`` with ``buf`` the inputs packed by ``controllers.pack_inputs`` and the state as
+    two flat arrays (``controllers.StatePacking``). Returns ``(tick, packing)``."""
+    from wbcl_jax.deploy.controllers import StatePacking, packed_tick
 
-    state0 = wbc.init_state()
-    _, treedef = jax.tree_util.tree_flatten(state0)
-    nt, ni = len(TERM_FIELDS), len(INPUT_FIELDS)
-
-    def step(*args):
-        terms = DynamicsTerms(**dict(zip(TERM_FIELDS, args[:nt])))
-        inp = FollowerInput(**dict(zip(INPUT_FIELDS, args[nt:nt + ni])))
-        st = jax.tree_util.tree_unflatten(treedef, args[nt + ni:])
-        tau, st2, sol = wbc.solve_terms(terms, inp, st)
-        i = st2.info
-        return (tau, sol.x, sol.mu, i.status, i.iterations, i.fallback) + tuple(jax.tree_util.tree_leaves(st2))
-
-    return step, state0
-
-
-def _term_specs(nv: int = 24, nf: int = 6, nj: int = 18):
-    f = jnp.float32
-    shapes = {"M": (nv, nv), "h": (nv,), "J": (3 * nf, nv), "Jdqd": (3 * nf,), "foot_pos": (nf, 3), "q": (nj,),
-              "qd": (nj,), "qvel": (nv,), "base_rot": (3, 3)}
-    ins = {"target": (nj,), "kp": (nj,), "kd": (nj,), "contact": (nf,), "friction": ()}
-    return ([jax.ShapeDtypeStruct(shapes[k], f) for k in TERM_FIELDS]
-            + [jax.ShapeDtypeStruct(ins[k], f) for k in INPUT_FIELDS])
+    packing = StatePacking(wbc.init_state())
+    return packed_tick(wbc, packing), packing
 
 
 def export_follower(wbc, path) -> pathlib.Path:
-    """Serialises ``wbc.solve_terms`` (its config frozen in) for the CPU to ``path`` (a zip)."""
+    """Serialises the packed tick of ``wbc.solve_terms`` (its config frozen in) for the CPU to
+    ``path`` (a zip)."""
+    from wbcl_jax.deploy.controllers import PACK_SIZE
     from wbcl_jax.rl.checkpoint import git_revision
 
-    step, state0 = follower_program(wbc)
-    leaves0 = [np.asarray(x) for x in jax.tree_util.tree_leaves(state0)]
-    specs = _term_specs() + [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves0]
-    exp = jax.export.export(jax.jit(step), platforms=["cpu"])(*specs)
+    tick, packing = follower_program(wbc)
+    si, sf = (np.asarray(a) for a in packing.pack(wbc.init_state()))
+    specs = [jax.ShapeDtypeStruct((PACK_SIZE,), jnp.float32), jax.ShapeDtypeStruct(si.shape, si.dtype),
+             jax.ShapeDtypeStruct(sf.shape, sf.dtype)]
+    exp = jax.export.export(jax.jit(tick), platforms=["cpu"])(*specs)
     buf = io.BytesIO()
-    np.savez(buf, *leaves0)
+    np.savez(buf, si=si, sf=sf)
     meta = {"format": FOLLOWER_FORMAT, "config": dataclasses.asdict(wbc.config), "term_fields": list(TERM_FIELDS),
-            "input_fields": list(INPUT_FIELDS), "n_state": len(leaves0), "git_revision": git_revision()}
+            "input_fields": list(INPUT_FIELDS), "pack_size": PACK_SIZE, "git_revision": git_revision()}
     return _write_zip(path, meta, {"follower.jaxexport": exp.serialize(), "state0.npz": buf.getvalue()})
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class ExportedFollower:
     """A loaded follower export. ``step(terms, target, kp, kd, contact, friction, state)`` ->
-    ``(tau, info, state)``; ``terms`` has the fields of ``dynamics.DynamicsTerms`` (numpy is fine)."""
+    ``(tau, info, state)``; ``terms`` has the fields of ``dynamics.DynamicsTerms`` (numpy is fine);
+    ``state`` is the pair of flat arrays ``init_state()`` gives and each step returns."""
 
     path: str
     meta: dict
@@ -213,15 +199,22 @@ class ExportedFollower:
 
     @classmethod
     def load(cls, path) -> "ExportedFollower":
+        from wbcl_jax.deploy.controllers import PACK_SIZE
+
         meta, z = _read_zip(path, FOLLOWER_FORMAT)
         with z:
             exp = _deserialize(z, "follower.jaxexport", path)
             with np.load(io.BytesIO(z.read("state0.npz"))) as f:
-                state0 = tuple(f[f"arr_{i}"] for i in range(int(meta["n_state"])))
+                state0 = (f["si"], f["sf"])
+        if meta.get("pack_size") != PACK_SIZE:
+            raise ExportError(f"{path}: packed for {meta.get('pack_size')} inputs, this version packs {PACK_SIZE}")
         return cls(str(path), meta, exp, state0)
 
     def __post_init__(self):
+        from wbcl_jax.deploy.controllers import PACK_SIZE
+
         object.__setattr__(self, "_call", jax.jit(self.exported.call))
+        object.__setattr__(self, "_buf", np.empty(PACK_SIZE, np.float32))
 
     @property
     def config(self) -> dict:
@@ -232,17 +225,17 @@ class ExportedFollower:
         return float(self.config["control_dt"])
 
     def init_state(self):
-        return self.state0
+        # On the device once: the ticks then pass back the arrays the call returned.
+        return tuple(jax.device_put(a) for a in self.state0)
 
     def step(self, terms, target, kp, kd, contact, friction, state):
-        f32 = np.float32
-        args = [np.asarray(getattr(terms, k), f32) for k in TERM_FIELDS]
-        args += [np.asarray(x, f32) for x in (target, kp, kd, contact, friction)]
-        out = self._call(*args, *state)
-        tau, x, mu, status, iters, fallback = (np.asarray(o) for o in out[:6])
-        info = {"x": x, "mu": float(mu), "status": int(status), "iterations": int(iters), "fallback": bool(fallback)}
-        # Back to numpy: device arrays fed back in would key a second compile of the same program.
-        return tau, info, tuple(np.asarray(o) for o in out[6:])
+        from wbcl_jax.deploy.controllers import pack_inputs
+
+        out, si, sf = self._call(pack_inputs(terms, target, kp, kd, contact, friction, self._buf), *state)
+        out = np.asarray(out)
+        info = {"mu": float(out[18]), "status": int(out[19]), "iterations": int(out[20]),
+                "fallback": bool(out[21])}
+        return out[:18].astype(np.float64), info, (si, sf)
 
 
 def load(path):

@@ -46,8 +46,11 @@ def equality_cascade(A, b, D, f, im, rank_tol: float, neqs=None):
     Ns = []
     rank = jnp.zeros((), jnp.int32)
     eq_levels = [k for k in range(L) if neqs is None or neqs[k] > 0]
+    # Each level's own rows only (static slices): the padding to the widest level would cost an
+    # eigh of that size per level (on the CPU an 18 x 18 eigh is ~26 us, a 3 x 3 one ~0.3 us).
+    rows = [(A[k], b[k]) if neqs is None else (A[k, :neqs[k]], b[k, :neqs[k]]) for k in range(L)]
     for k in range(L):  # static, L <= a handful
-        Ak, bk = A[k], b[k]
+        Ak, bk = rows[k]
         Ns.append(N)
         if k not in eq_levels:
             continue
@@ -67,10 +70,11 @@ def equality_cascade(A, b, D, f, im, rank_tol: float, neqs=None):
     # Every level stationary in the null space of the levels above: N_k A_k^T (A_k x - b_k) = 0.
     stationary = jnp.array(True)
     for k in eq_levels:
-        w = A[k] @ x - b[k]
-        g = Ns[k] @ (A[k].T @ w)
-        an = jnp.linalg.norm(A[k])
-        scale = an * (an * xn + jnp.linalg.norm(b[k])) + jnp.finfo(dtype).tiny
+        Ak, bk = rows[k]
+        w = Ak @ x - bk
+        g = Ns[k] @ (Ak.T @ w)
+        an = jnp.linalg.norm(Ak)
+        scale = an * (an * xn + jnp.linalg.norm(bk)) + jnp.finfo(dtype).tiny
         stationary = stationary & (jnp.linalg.norm(g) <= stat_tol * scale)
     # Minimum norm: nothing left in the remaining free space.
     minimal = jnp.linalg.norm(N @ x) <= stat_tol * (xn + jnp.finfo(dtype).tiny)
