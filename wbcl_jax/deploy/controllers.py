@@ -157,7 +157,7 @@ def pack_inputs(terms, target, kp, kd, contact, friction, out: np.ndarray | None
 class StatePacking:
     """The follower state (a pytree of bool, int32 and float32 arrays) as two flat arrays, int32
     and float32, fixed by a template state. A jitted call pays per argument and per output
-    (~4 us each on the 2-core dev CPU, docs/deploy.md); the WBC state has 15 leaves, so the tick
+    (on the 2-core dev CPU ~0.6 us per argument and ~1.8 us per output, docs/deploy.md); the WBC state has 15 leaves, so the tick
     carries it packed. ``pack``/``unpack`` are jnp functions, used inside the jitted tick."""
 
     def __init__(self, template):
