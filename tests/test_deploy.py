@@ -331,13 +331,13 @@ def test_packed_follower_tick_matches_solve_terms(policy):
     assert f._tick._cache_size() == 1  # one compile: no retracing per tick
 
 
-def test_state_packing_round_trip():
+def test_state_packing_round_trip(spec):
     """The follower state packed into (int32, float32) vectors and back is the same pytree, leaf
     for leaf (dtypes and shapes included, zero-size leaves too); other dtypes are refused."""
     from wbcl_jax.follower.config import DEPLOYMENT_CONFIG
     from wbcl_jax.follower.wbc import WholeBodyFollower
 
-    wbc = WholeBodyFollower(robot_lib.robot_spec(robot_lib.load_model("flat")), DEPLOYMENT_CONFIG)
+    wbc = WholeBodyFollower(spec, DEPLOYMENT_CONFIG)
     st0 = wbc.init_state()
     rng = np.random.default_rng(0)
     leaves, treedef = jax.tree_util.tree_flatten(st0)

@@ -154,6 +154,14 @@ def pack_inputs(terms, target, kp, kd, contact, friction, out: np.ndarray | None
     return out
 
 
+def decode_output(out) -> tuple[np.ndarray, dict]:
+    """The packed tick's output vector as ``(tau (18,) float64, info)``."""
+    out = np.asarray(out)
+    info = {"mu": float(out[18]), "status": int(out[19]), "iterations": int(out[20]),
+            "fallback": bool(out[21])}
+    return out[:18].astype(np.float64), info
+
+
 class StatePacking:
     """The follower state (a pytree of bool, int32 and float32 arrays) as two flat arrays, int32
     and float32, fixed by a template state. A jitted call pays per argument and per output
@@ -257,10 +265,7 @@ class _LiveWBC:
 
     def step(self, terms, target, kp, kd, contact, friction, state):
         out, si, sf = self._tick(pack_inputs(terms, target, kp, kd, contact, friction, self._buf), *state)
-        out = np.asarray(out)
-        info = {"mu": float(out[18]), "status": int(out[19]), "iterations": int(out[20]),
-                "fallback": bool(out[21])}
-        return out[:18].astype(np.float64), info, (si, sf)
+        return (*decode_output(out), (si, sf))
 
     def step_unpacked(self, terms, target, kp, kd, contact, friction, state):
         """The same tick through ``jax.jit(solve_terms)`` on separate arrays and the unpacked state

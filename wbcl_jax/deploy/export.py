@@ -229,13 +229,10 @@ class ExportedFollower:
         return tuple(jax.device_put(a) for a in self.state0)
 
     def step(self, terms, target, kp, kd, contact, friction, state):
-        from wbcl_jax.deploy.controllers import pack_inputs
+        from wbcl_jax.deploy.controllers import decode_output, pack_inputs
 
         out, si, sf = self._call(pack_inputs(terms, target, kp, kd, contact, friction, self._buf), *state)
-        out = np.asarray(out)
-        info = {"mu": float(out[18]), "status": int(out[19]), "iterations": int(out[20]),
-                "fallback": bool(out[21])}
-        return out[:18].astype(np.float64), info, (si, sf)
+        return (*decode_output(out), (si, sf))
 
 
 def load(path):

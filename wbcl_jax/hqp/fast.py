@@ -46,8 +46,8 @@ def equality_cascade(A, b, D, f, im, rank_tol: float, neqs=None):
     Ns = []
     rank = jnp.zeros((), jnp.int32)
     eq_levels = [k for k in range(L) if neqs is None or neqs[k] > 0]
-    # Each level's own rows only (static slices): the padding to the widest level would cost an
-    # eigh of that size per level (on the CPU an 18 x 18 eigh is ~26 us, a 3 x 3 one ~0.3 us).
+    # Each level's own rows only (static slices): padding rows add nothing but size to the Gram's
+    # eigh and the products (measured on the CPU deploy tick: no time change, docs/deploy.md).
     rows = [(A[k], b[k]) if neqs is None else (A[k, :neqs[k]], b[k, :neqs[k]]) for k in range(L)]
     for k in range(L):  # static, L <= a handful
         Ak, bk = rows[k]
