@@ -16,6 +16,8 @@ Rows (wall time per call, closed loop on the MuJoCo plant, flat ground, standing
   * "controller tick": everything the controller does in a tick (follower + the policy on every 10th),
     as wall time and as the process's CPU time (on a shared machine the wall time mostly measures
     the other processes; the CPU time is what the tick costs);
+  * ``--stand-time S``: each episode starts after S s of a PD stand (the robot standing on loaded
+    feet) instead of at the env's spawn 5 mm above the ground;
   * real time: the same loop paced to wall time (run_episode(realtime=True)), overrunning ticks
     counted, and the rate it achieved.
 """
@@ -44,7 +46,7 @@ import numpy as np  # noqa: E402
 
 from wbcl_jax import dynamics  # noqa: E402
 from wbcl_jax.deploy.controllers import PolicyController  # noqa: E402
-from wbcl_jax.deploy.loop import run_episode  # noqa: E402
+from wbcl_jax.deploy.loop import PlantOptions, run_episode  # noqa: E402
 from wbcl_jax.deploy.monitor import _stats  # noqa: E402
 from common import machine, markdown_table, write_json  # noqa: E402  (benchmarks/ is on sys.path)
 
@@ -91,6 +93,9 @@ def main(argv=None):
     ap.add_argument("--command", type=float, nargs=3, default=(0.3, 0.0, 0.0))
     ap.add_argument("--threads", choices=("one", "default"), default="one", help="XLA CPU threads")
     ap.add_argument("--cpu", type=int, metavar="N", help="pin the process to CPU core N (set before jax starts)")
+    ap.add_argument("--stand-time", type=float, default=0.0, metavar="S",
+                    help="seconds of a PD stand before each episode's controller takes over (PlantOptions.stand_time); "
+                         "0: start at the env's spawn, 5 mm above the ground (the landing transient is then measured too)")
     ap.add_argument("--out", help="write the results as JSON")
     ap.add_argument("--follower-set", action="append", default=[], metavar="KEY=VALUE",
                     help="a deployment FollowerConfig override (VALUE as JSON), e.g. fast_iters=3; repeatable")
@@ -100,18 +105,20 @@ def main(argv=None):
     cmd = np.asarray(a.command)
     res = {"machine": machine(), "threads": a.threads, "seconds": a.seconds, "command": list(cmd),
            "checkpoint": a.checkpoint or "untrained cpu_small networks", "load_avg_start": os.getloadavg(),
-           "cpu_affinity": sorted(os.sched_getaffinity(0)), "xla_flags": os.environ.get("XLA_FLAGS", "")}
+           "cpu_affinity": sorted(os.sched_getaffinity(0)), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+           "stand_time": a.stand_time}
+    plant = PlantOptions(stand_time=a.stand_time)
 
     t0 = time.perf_counter()
     overrides = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.follower_set)} or None
     res["follower_overrides"] = overrides
     wbc = PolicyController(policy, "wbc", overrides=overrides)
-    log_w = run_episode(wbc, "flat", cmd, 0.02)  # warm-up: compiles (in reset) and a few ticks
+    log_w = run_episode(wbc, "flat", cmd, 0.02, plant=plant)  # warm-up: compiles (in reset) and a few ticks
     res["wbc_compile_and_warmup_s"] = time.perf_counter() - t0
-    log_w = run_episode(wbc, "flat", cmd, a.seconds)
+    log_w = run_episode(wbc, "flat", cmd, a.seconds, plant=plant)
     pd = PolicyController(policy, "pd")
-    run_episode(pd, "flat", cmd, 0.02)
-    log_p = run_episode(pd, "flat", cmd, a.seconds)
+    run_episode(pd, "flat", cmd, 0.02, plant=plant)
+    log_p = run_episode(pd, "flat", cmd, a.seconds, plant=plant)
     terms = bench_terms(wbc, 2000)
     iw, ip = log_w.info, log_p.info
     rows = [row("C-engine terms (terms_mujoco)", terms),
@@ -135,7 +142,7 @@ def main(argv=None):
     rt = []
     for name, ctrl in (("WBC", wbc), ("PD", pd)):
         t0 = time.perf_counter()
-        log = run_episode(ctrl, "flat", cmd, a.realtime_seconds, realtime=True)
+        log = run_episode(ctrl, "flat", cmd, a.realtime_seconds, realtime=True, plant=plant)
         wall = time.perf_counter() - t0
         n = len(log)
         rt.append({"follower": name, "ticks": n, "simulated s": n * 0.002, "wall s": wall,
@@ -145,7 +152,8 @@ def main(argv=None):
     res["load_avg_end"] = os.getloadavg()
 
     print(f"## Deployment loop on the CPU ({res['machine']['date']}, jax {jax.__version__}, mujoco "
-          f"{mujoco.__version__}, XLA threads: {a.threads}, CPUs {res['cpu_affinity']}, load avg {res['load_avg_start'][0]:.1f})\n")
+          f"{mujoco.__version__}, XLA threads: {a.threads}, CPUs {res['cpu_affinity']}, load avg {res['load_avg_start'][0]:.1f}, "
+          f"PD stand before hand-over {a.stand_time:g} s)\n")
     print(markdown_table(rows, ["what", "n", "p50 ms", "p99 ms", "max ms", "over 2 ms"]))
     print(f"\nWBC solver over the episode: {res['wbc_solver']}; "
           f"compile + warm-up {res['wbc_compile_and_warmup_s']:.1f} s")

@@ -118,6 +118,30 @@ def test_plant_contact_is_stable(spec, plant_dt):
     assert creep.max() < 5e-3
 
 
+def test_stand_time_hands_over_a_standing_robot(spec):
+    """PlantOptions.stand_time: the controller's first tick sees the robot standing on loaded feet at
+    t = 0 (a robot after its stand-up routine); without it, the spawn with every foot in the air."""
+    first = {}
+
+    class Spy(StandController):
+        def reset(self, s):
+            first["reset"] = s
+            super().reset(s)
+
+    log = run_episode(Spy(), "flat", np.zeros(3), 0.01)
+    assert first["reset"].t == 0.0 and np.all(first["reset"].foot_pressure == 0.0)
+    z_spawn = log.base_pos[0, 2]
+    log = run_episode(Spy(), "flat", np.zeros(3), 0.01, plant=PlantOptions(stand_time=0.3))
+    s = first["reset"]
+    assert s.t == 0.0 and log.t[0] == 0.0 and len(log) == 5
+    assert np.all(s.foot_pressure > 20.0)  # each foot carries a share of the ~300 N weight
+    np.testing.assert_allclose(s.foot_pressure.sum(), spec.total_mass * 9.81, rtol=0.05)
+    assert z_spawn - 0.02 < log.base_pos[0, 2] < z_spawn  # settled a few mm below the spawn
+    assert np.abs(log.base_lin_vel_world[0]).max() < 0.02
+    with pytest.raises(ValueError, match="stand_time"):
+        PlantOptions(stand_time=-1.0)
+
+
 def test_heightfield_scene_spawns_on_the_terrain(spec):
     log = run_episode(StandController(), "rough", np.zeros(3), 0.3)
     assert not log.fell
@@ -466,6 +490,7 @@ def test_example_configs_load(spec):
     ({"plant_dt": 0.0015}, "'plant_dt'"),
     ({"friction_range": [0.5, 0.1]}, "'friction_range'"),
     ({"contact_source": "vision"}, "'contact_source'"),
+    ({"stand_time": -0.5}, "'stand_time'"),
     ({"scene": "moon"}, "'scene'"),
 ])
 def test_deploy_config_errors_name_the_field(d, field, spec):
@@ -622,16 +647,17 @@ def test_cli(ckpt, tmp_path, capsys):
 
     helptext = build_parser().format_help()
     for opt in ("--scene", "--checkpoint", "--config", "--duration", "--command", "--follower", "--realtime",
-                "--export"):
+                "--export", "--stand-time"):
         assert opt in helptext
     out = tmp_path / "rep.json"
     rc = main(["--checkpoint", str(ckpt), "--duration", "0.04", "--follower", "pd", "--command", "0.2", "0", "0",
-               "--json", str(out), "--log", str(tmp_path / "log.npz")])
+               "--json", str(out), "--log", str(tmp_path / "log.npz"), "--stand-time", "0.05"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "hazards: slip" in text and "p99" in text
     rep = json.loads(out.read_text())
     assert rep["config"]["follower"] == "pd" and rep["timing"]["tick"]["n"] == 20
+    assert rep["config"]["stand_time"] == 0.05
     assert set(rep["hazards"]) >= {"hazard_slip", "hazard_torque", "hazard_collision"}
     assert np.load(tmp_path / "log.npz")["tau"].shape == (20, 18)
     bad = tmp_path / "bad.toml"

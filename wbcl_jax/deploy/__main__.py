@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-source", choices=("estimator", "pressure", "fused"),
                    help="what tells the follower which feet are in stance (default fused)")
     p.add_argument("--seed", type=int, help="seed of the sensor noise")
+    p.add_argument("--stand-time", type=float, metavar="S",
+                   help="seconds of a PD stand before the controller takes over (default 0: start at the spawn)")
     p.add_argument("--realtime", action="store_true", help="pace ticks to wall time; overruns are counted, not fatal")
     p.add_argument("--export", metavar="DIR",
                    help="write DIR/policy.zip and DIR/follower.zip (jax.export), then run from those files")
@@ -90,6 +92,8 @@ def resolve_config(args, spec):
         over["seed"] = args.seed
     if args.realtime:
         over["realtime"] = True
+    if args.stand_time is not None:
+        over["stand_time"] = args.stand_time
     return dataclasses.replace(cfg, **over) if over else cfg
 
 

@@ -65,6 +65,10 @@ class DeployConfig:
     realtime: bool = False
     fall_tilt_deg: float = 60.0
     stop_on_fall: bool = True
+    # s of a joint PD stand before the controller takes over (loop.PlantOptions.stand_time): the
+    # robot then starts standing on loaded feet, as after a real robot's stand-up routine; 0: it
+    # starts at the env's spawn, feet 5 mm above the ground.
+    stand_time: float = 0.0
 
     def __post_init__(self):
         _validate(self)
@@ -73,7 +77,8 @@ class DeployConfig:
         from wbcl_jax.deploy.loop import PlantOptions
 
         return PlantOptions(plant_dt=self.plant_dt, iterations=self.plant_iterations,
-                            fall_tilt_deg=self.fall_tilt_deg, stop_on_fall=self.stop_on_fall)
+                            fall_tilt_deg=self.fall_tilt_deg, stop_on_fall=self.stop_on_fall,
+                            stand_time=self.stand_time)
 
 
 def _err(field, msg):
@@ -103,6 +108,9 @@ def _validate(c: DeployConfig):
         _err("command", f"must be 3 finite numbers (vx, vy, yaw rate), got {c.command!r}")
     if not isinstance(c.seed, int) or isinstance(c.seed, bool):
         _err("seed", f"must be an integer, got {c.seed!r}")
+    if (isinstance(c.stand_time, bool) or not isinstance(c.stand_time, (int, float))
+            or not math.isfinite(c.stand_time) or c.stand_time < 0):
+        _err("stand_time", f"must be a number of seconds >= 0, got {c.stand_time!r}")
     if c.plant_iterations is not None and (not isinstance(c.plant_iterations, int) or c.plant_iterations < 1):
         _err("plant_iterations", f"must be an integer >= 1, got {c.plant_iterations!r}")
     if c.follower not in FOLLOWERS:
@@ -188,7 +196,7 @@ def config_from_dict(d: Mapping[str, Any], base: DeployConfig = DeployConfig(), 
         elif k == "follower_config":
             continue  # below, once control_dt is known
         elif k in ("duration", "control_dt", "policy_dt", "plant_dt", "pressure_threshold", "pressure_scale",
-                   "fall_tilt_deg") and isinstance(v, int) and not isinstance(v, bool):
+                   "fall_tilt_deg", "stand_time") and isinstance(v, int) and not isinstance(v, bool):
             v = float(v)
         kw[k] = v
     control_dt = kw.get("control_dt", base.control_dt)

@@ -39,6 +39,7 @@ from wbcl_jax.deploy import sensors as sensors_lib
 from wbcl_jax.deploy.interface import Controller, EpisodeLog
 
 SPAWN_HEIGHT = 0.19  # m above the terrain: EnvConfig.spawn_height, before the clearance below
+STAND_KP, STAND_KD = 80.0, 2.0  # N m/rad, N m s/rad: PlantOptions.stand_time's PD (follower/pd.py's gains)
 SPAWN_CLEARANCE = 0.005  # m, EnvConfig.spawn_clearance: the trunk is then moved so the lowest foot is this high
 CONTACT_DISTANCE = 0.005  # m, the env's ground-truth contact rule (SafetyConfig.contact_distance)
 _FOOTPRINT = np.stack(np.meshgrid(np.linspace(-0.45, 0.45, 5), np.linspace(-0.45, 0.45, 5)), -1).reshape(-1, 2)
@@ -52,12 +53,19 @@ class PlantOptions:
     fall_tilt_deg: float = 60.0
     fall_clearance: float = 0.0  # m of trunk-box clearance above the terrain below which it fell
     stop_on_fall: bool = True
+    # Seconds the plant holds the spawn pose with a joint PD (STAND_KP / STAND_KD, the PD follower's
+    # gains) before the controller takes over, as a robot's stand-up routine does; the episode (its
+    # clock, log and the controller's reset) starts at the hand-over. 0: the controller gets the
+    # robot at the spawn, feet 5 mm above the ground, as the env's episodes start.
+    stand_time: float = 0.0
 
     def __post_init__(self):
         if not (math.isfinite(self.plant_dt) and self.plant_dt > 0):
             raise ValueError(f"plant_dt: must be positive, got {self.plant_dt!r}")
         if self.iterations is not None and self.iterations < 1:
             raise ValueError(f"iterations: must be >= 1, got {self.iterations!r}")
+        if not (math.isfinite(self.stand_time) and self.stand_time >= 0):
+            raise ValueError(f"stand_time: must be >= 0 seconds, got {self.stand_time!r}")
         if not 0 < self.fall_tilt_deg <= 180:
             raise ValueError(f"fall_tilt_deg: must be in (0, 180], got {self.fall_tilt_deg!r}")
 
@@ -139,6 +147,18 @@ class Plant:
 
     def forward(self):
         mujoco.mj_forward(self.model, self.data)
+
+    def stand(self, seconds: float):
+        """Holds the current joint positions with a PD for ``seconds``, then restarts the clock at 0
+        (``ctrl`` keeps the last PD torque until the controller's first one replaces it)."""
+        m, d, spec = self.model, self.data, self.spec
+        q_ref = d.qpos[spec.qpos_adr].copy()
+        for _ in range(int(round(seconds / m.opt.timestep))):
+            tau = STAND_KP * (q_ref - d.qpos[spec.qpos_adr]) - STAND_KD * d.qvel[spec.dof_adr]
+            d.ctrl[self._act] = np.clip(tau, self._ctrl_lo, self._ctrl_hi)
+            mujoco.mj_step(m, d)
+        d.time = 0.0
+        mujoco.mj_forward(m, d)  # ctrl keeps the stand's last torque: the sensors see the robot held
 
     def apply(self, tau: np.ndarray, n_steps: int) -> np.ndarray:
         """Holds ``tau`` for ``n_steps`` plant steps; returns the torque the motors applied (clipped)."""
@@ -266,6 +286,8 @@ def run_episode(controller: Controller, scene, command, duration: float, *, seed
     cmd_fn = _command_fn(command)
     P = Plant(scene, plant)
     P.reset(init, rng)
+    if plant.stand_time > 0:
+        P.stand(plant.stand_time)
     n = int(round(duration / control_dt))
     logs: dict[str, list] = {k: [] for k in ("t", "base_pos", "base_quat", "base_lin_vel_world", "base_lin_vel_body",
                                              "base_ang_vel_body", "q", "qd", "tau", "foot_pos", "foot_contact",
@@ -329,4 +351,4 @@ def run_episode(controller: Controller, scene, command, duration: float, *, seed
     return log
 
 
-__all__ = ["run_episode", "Plant", "PlantOptions", "Truth", "SPAWN_HEIGHT", "SPAWN_CLEARANCE", "CONTACT_DISTANCE", "default_qpos"]
+__all__ = ["run_episode", "Plant", "PlantOptions", "Truth", "SPAWN_HEIGHT", "SPAWN_CLEARANCE", "STAND_KP", "STAND_KD", "CONTACT_DISTANCE", "default_qpos"]
