@@ -20,8 +20,9 @@ import sys  # noqa: E402
 
 EPILOG = """\
 examples:
-  python -m wbcl_jax.deploy --scene flat --checkpoint checkpoints/flat --duration 10 --command 0.5 0 0
-  python -m wbcl_jax.deploy --checkpoint runs/flat --config experiments/deploy/sand.toml --follower wbc
+  python -m wbcl_jax.deploy --scene flat --checkpoint checkpoints/flat_pd --duration 10 --command 0.5 0 0
+  python -m wbcl_jax.deploy --checkpoint runs/flat --config experiments/deploy/sand_reduced_range.toml --follower wbc
+  python -m wbcl_jax.deploy --checkpoint checkpoints/flat_pd --stand-time 0.3 --cpu 1   # handed over standing
   python -m wbcl_jax.deploy --checkpoint runs/flat --export out/flat   # policy.zip + follower.zip, then runs them
   python -m wbcl_jax.deploy --checkpoint out/flat/policy.zip --follower out/flat/follower.zip --realtime
   python -m wbcl_jax.deploy --stand --duration 2                      # no policy: PD stand, checks the plant
