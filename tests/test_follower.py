@@ -48,8 +48,8 @@ _SOLVERS = {}
 
 
 # LLVM at -O0 for these solver builds: each is called a handful of times, and on the 2-core CPU
-# the compile dominates (block_rank test 80 -> 47 s; the whole module + test_rl.py 445 -> 405 s,
-# 2026-12-17). Same HLO, so the same semantics; only the machine code is less optimised.
+# the compile dominates (2026-12-17, two runs of this module: the four tests that build solvers
+# 249 -> 145 s). Same HLO, so the same semantics; only the machine code is less optimised.
 _TEST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
