@@ -42,6 +42,7 @@ from wbcl_jax import robot as robot_lib
 from wbcl_jax.deploy.config import CONTACT_SOURCES, DeployConfig, follower_config_from_dict, read_file
 from wbcl_jax.deploy.interface import Sensors
 from wbcl_jax.follower.config import DEPLOYMENT_CONFIG, FollowerConfig, joint_limits, torque_limits
+from wbcl_jax.follower.pd import PDFollower
 
 ACTION_CLIP = 10.0  # the env clips actions to +-10 before use (HexapodEnv.step)
 
@@ -378,8 +379,6 @@ class PolicyController:
             if follower == "wbc":
                 self.follower = _LiveWBC(self.spec, cfg)
             elif follower == "pd":
-                from wbcl_jax.follower.pd import PDFollower
-
                 pd = PDFollower(self.spec)  # the training follower's gains (make_follower('pd'))
                 self.follower = None
                 self.pd_kp, self.pd_kd = float(pd.kp), float(pd.kd)
@@ -521,8 +520,8 @@ def pd_torques(kp, kd, target, sensors: Sensors, tau_max) -> np.ndarray:
 class StandController:
     """Holds the default pose with the PD follower's law and gains (no policy): a plant/loop baseline."""
 
-    kp: float = 80.0
-    kd: float = 2.0
+    kp: float = PDFollower.kp
+    kd: float = PDFollower.kd
     name: str = "stand_pd"
     control_dt: float | None = None
 
