@@ -47,18 +47,12 @@ def robot():
 _SOLVERS = {}
 
 
-# LLVM at -O0 for these solver builds: each is called a handful of times, and on the 2-core CPU
-# the compile dominates (2026-12-17, two runs of this module: the four tests that build solvers
-# 249 -> 145 s). Same HLO, so the same semantics; only the machine code is less optimised.
-_TEST_COMPILE = {"xla_backend_optimization_level": 0}
-
-
 def solver(spec, cfg):
     """jit(vmap(solve_terms)) per config, shared by every test of this module."""
     key = cfg
     if key not in _SOLVERS:
         wbc = WholeBodyFollower(spec, cfg)
-        _SOLVERS[key] = (wbc, jax.jit(jax.vmap(wbc.solve_terms), compiler_options=_TEST_COMPILE))
+        _SOLVERS[key] = (wbc, jax.jit(jax.vmap(wbc.solve_terms)))
     return _SOLVERS[key]
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import types
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +19,11 @@ import pytest
 
 from hqp_reference import reference_solve
 from wbcl_jax.hqp import HQPWarmStart, Task, solve
+
+# The default LLVM level (3) for this module's programs: conftest.py compiles the suite at 0, which
+# moves float64 answers by rounding enough to matter at this module's 1e-9 oracle tolerances
+# (2026-12-17: one 'conflicting' problem's first-level slack 2e-6 instead of 1e-9).
+HQP_JIT = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 3})
 
 SMALL = (5, 24, 48, 48)          # levels, vars, equality rows, inequality rows
 FULL = (5, 60, 120, 120)
@@ -109,15 +115,15 @@ def _one(A, b, D, f, em, im, warm=None, fast=False, fast_iters=0, block=False):
 def _batched(warm: bool, dtype: str, fast: bool = False, fast_iters: int = 0, block: bool = False):
     del dtype  # part of the cache key: one compiled function per precision
     if block:
-        return jax.jit(jax.vmap(functools.partial(_one, block=True)))
+        return HQP_JIT(jax.vmap(functools.partial(_one, block=True)))
     if fast:
-        return jax.jit(jax.vmap(functools.partial(_one, fast=True, fast_iters=fast_iters)))
+        return HQP_JIT(jax.vmap(functools.partial(_one, fast=True, fast_iters=fast_iters)))
     if warm:
         def warm_one(A, b, D, f, em, im, wa, wv):
             ws = HQPWarmStart(tuple(wa[k] for k in range(wa.shape[0])), tuple(wv[k] for k in range(wv.shape[0])))
             return _one(A, b, D, f, em, im, ws)
-        return jax.jit(jax.vmap(warm_one))
-    return jax.jit(jax.vmap(_one))
+        return HQP_JIT(jax.vmap(warm_one))
+    return HQP_JIT(jax.vmap(_one))
 
 
 def solve_batch(padded, dtype, warm=None, fast=False, fast_iters=0, block=False):
@@ -301,7 +307,7 @@ def test_kkt_residuals_f64(problems, results_f64):
 # ----------------------------------------------------------------------------- properties
 
 def test_vmap_equals_python_loop(padded, results_f64):
-    one = jax.jit(_one)
+    one = HQP_JIT(_one)
     with x64():
         for i in range(6):
             r = jax.tree_util.tree_map(np.asarray, one(*[jnp.asarray(a) for a in padded["small"][i]]))
@@ -335,7 +341,7 @@ def test_fast_path_exact_where_it_answers(padded, results_f64, results_f32, dtyp
     missed = ~answered & ~tight
     assert missed.sum() <= max(1, n // 100), f"fast path refused {missed.sum()} problems with no binding row"
     if dtype == "f64":
-        one = jax.jit(functools.partial(_one, fast=True))
+        one = HQP_JIT(functools.partial(_one, fast=True))
         with x64():
             for i in [int(j) for j in np.flatnonzero(answered)[:2]] + [int(np.flatnonzero(~answered)[0])]:
                 ri = one(*[jnp.asarray(a) for a in probs[i]])
@@ -381,7 +387,7 @@ def test_fast_path_compacted_batch_equals_loop(padded, results_f64):
         def tiers(A, b, D, f, em, im):  # K = 1, 4, 8 of 16: the 2 refused go to the K = 4 sub-batch
             return solve([Task(A[k], b[k], D[k], f[k], em[k], im[k]) for k in range(A.shape[0])],
                          fast_path=True, compact=(0.5, 1 / 16, 0.25))
-        runs = [jax.jit(jax.vmap(functools.partial(_one, fast=True)))(*args), jax.jit(jax.vmap(tiers))(*args)]
+        runs = [HQP_JIT(jax.vmap(functools.partial(_one, fast=True)))(*args), HQP_JIT(jax.vmap(tiers))(*args)]
     for r in runs:
         r = jax.tree_util.tree_map(np.asarray, r)
         answered = (r.iterations.sum(axis=1) == 0) & (r.final_iterations == 0)
@@ -451,7 +457,7 @@ def test_equality_stack_is_recursive_pseudo_inverse():
                 x = x + np.linalg.pinv(AN, rcond=1e-10) @ (b - A @ x)
                 N = N - np.linalg.pinv(AN, rcond=1e-10) @ AN
             z = jnp.zeros((0, nx))
-            r = jax.jit(solve)([Task(jnp.asarray(A), jnp.asarray(b), z, jnp.zeros(0)) for A, b in levels])
+            r = HQP_JIT(solve)([Task(jnp.asarray(A), jnp.asarray(b), z, jnp.zeros(0)) for A, b in levels])
             np.testing.assert_allclose(np.asarray(r.x), x, atol=1e-8)
             assert int(r.status) == 0 and int(r.rank) == nx
 
@@ -461,7 +467,7 @@ def test_box_above_target_is_clipped_target():
     nx = 9
     lo, hi = -rng.uniform(0.1, 1, nx), rng.uniform(0.1, 1, nx)
     box = Task(jnp.zeros((0, nx)), jnp.zeros(0), jnp.vstack([jnp.eye(nx), -jnp.eye(nx)]), jnp.concatenate([hi, -lo]))
-    fn = jax.jit(lambda t, tgt: solve([box, Task(jnp.eye(nx), tgt, jnp.zeros((0, nx)), jnp.zeros(0))]))
+    fn = HQP_JIT(lambda t, tgt: solve([box, Task(jnp.eye(nx), tgt, jnp.zeros((0, nx)), jnp.zeros(0))]))
     for _ in range(3):
         target = 2 * rng.normal(size=nx)
         r = fn(box, jnp.asarray(target, jnp.float32))
@@ -474,7 +480,7 @@ def test_infeasible_box_gives_least_violation_no_nan():
     # x <= -1 and -x <= -1 (x >= 1): the least-violation point is 0 with both slacks 1.
     D = jnp.array([[1.0], [-1.0]])
     f = jnp.array([-1.0, -1.0])
-    r = jax.jit(solve)([Task(jnp.zeros((0, 1)), jnp.zeros(0), D, f), Task(jnp.ones((1, 1)), jnp.array([5.0]), jnp.zeros((0, 1)), jnp.zeros(0))])
+    r = HQP_JIT(solve)([Task(jnp.zeros((0, 1)), jnp.zeros(0), D, f), Task(jnp.ones((1, 1)), jnp.array([5.0]), jnp.zeros((0, 1)), jnp.zeros(0))])
     assert np.all(np.isfinite(np.asarray(r.x)))
     np.testing.assert_allclose(np.asarray(r.x), [0.0], atol=1e-5)
     np.testing.assert_allclose(np.asarray(r.v[0]), [1.0, 1.0], atol=1e-5)
@@ -483,7 +489,7 @@ def test_infeasible_box_gives_least_violation_no_nan():
 def test_iteration_bound_reports_status_and_keeps_feasibility(padded):
     A, b, D, f, em, im = padded["small"][1]
     tasks = [Task(*[jnp.asarray(a[k]) for a in (A, b, D, f, em, im)]) for k in range(SMALL[0])]
-    r = jax.jit(functools.partial(solve, max_iter=1))(tasks)
+    r = HQP_JIT(functools.partial(solve, max_iter=1))(tasks)
     assert int(r.status) == 1
     assert np.all(np.isfinite(np.asarray(r.x)))
 
@@ -496,7 +502,7 @@ def test_batch_stop_cuts_off_at_most_its_share(padded, results_f64):
     B, stop = 40, 0.1
     allowed = int(np.floor(stop * B))
     exact = jax.tree_util.tree_map(lambda a: a[:B], results_f64["small"])
-    fn = jax.jit(jax.vmap(lambda *a: solve([Task(*[x[k] for x in a]) for k in range(a[0].shape[0])],
+    fn = HQP_JIT(jax.vmap(lambda *a: solve([Task(*[x[k] for x in a]) for k in range(a[0].shape[0])],
                                            batch_stop=stop)))
     with x64():
         args = [np.stack([padded["small"][i][j] for i in range(B)]) for j in range(6)]
@@ -530,7 +536,7 @@ def test_batch_stop_counts_only_the_fast_paths_refusals(padded, results_f64):
         pick = np.concatenate([np.nonzero(refused)[0][:n_ref], np.nonzero(~refused)[0][:B - n_ref]])
         assert len(pick) == B and refused[pick].sum() == n_ref
         args = [a[pick] for a in args_all]
-        fn = jax.jit(jax.vmap(lambda *a: solve([Task(*[x[k] for x in a]) for k in range(a[0].shape[0])],
+        fn = HQP_JIT(jax.vmap(lambda *a: solve([Task(*[x[k] for x in a]) for k in range(a[0].shape[0])],
                                                fast_path=True, compact=0.25, batch_stop=stop)))
         r = jax.tree_util.tree_map(np.asarray, fn(*args))
     exact_x = np.asarray(results_f64["small"].x)[pick]
@@ -542,7 +548,7 @@ def test_batch_stop_counts_only_the_fast_paths_refusals(padded, results_f64):
 
 
 def test_batch_stop_is_ignored_unbatched(padded, results_f64):
-    one = jax.jit(lambda *a: solve([Task(*[x[k] for x in a]) for k in range(a[0].shape[0])], batch_stop=0.5))
+    one = HQP_JIT(lambda *a: solve([Task(*[x[k] for x in a]) for k in range(a[0].shape[0])], batch_stop=0.5))
     with x64():
         for i in range(3):
             r = jax.tree_util.tree_map(np.asarray, one(*[jnp.asarray(x) for x in padded["small"][i]]))
@@ -590,7 +596,7 @@ def _unbatched_runs(probs, dtype, warm=None, reuse=True):
     patch = contextlib.nullcontext() if reuse else mock.patch.object(cascade, "_by_batching", lambda cu, cb: cb)
     ctx = x64() if dtype == "f64" else contextlib.nullcontext()
     with ctx, patch:
-        r = jax.jit(lambda a: jax.lax.map(one, a))(args)   # a fresh function: traced under the patch
+        r = HQP_JIT(lambda a: jax.lax.map(one, a))(args)   # a fresh function: traced under the patch
         return jax.tree_util.tree_map(np.asarray, r)
 
 
@@ -666,8 +672,8 @@ def test_block_rank_update_completes_what_the_gram_cannot_resolve():
     Q0 = jnp.zeros((nx, nx + m), jnp.float32)
     r0 = jnp.zeros((), jnp.int32)
     mask = jnp.ones(m, bool)
-    blk = jax.jit(lambda rows: append_rows_block(Q0, r0, rows, mask, tau))
-    gs = jax.jit(lambda rows: append_rows(jnp.zeros((nx, nx), jnp.float32), r0, rows, mask, tau)[:2])
+    blk = HQP_JIT(lambda rows: append_rows_block(Q0, r0, rows, mask, tau))
+    gs = HQP_JIT(lambda rows: append_rows(jnp.zeros((nx, nx), jnp.float32), r0, rows, mask, tau)[:2])
     for rows, want in ((rows_ind, 3), (rows_dep, 2)):
         Q, rank = blk(jnp.asarray(rows))
         assert int(rank) == want == int(gs(jnp.asarray(rows))[1])
@@ -677,7 +683,7 @@ def test_block_rank_update_completes_what_the_gram_cannot_resolve():
         # every row lies in span(Q)
         res = rows - (rows @ Qk) @ Qk.T
         assert np.max(np.linalg.norm(res, axis=1) / np.linalg.norm(rows, axis=1)) < 1e-4
-    Qb, rb = jax.jit(jax.vmap(lambda rows: append_rows_block(Q0, r0, rows, mask, tau)))(
+    Qb, rb = HQP_JIT(jax.vmap(lambda rows: append_rows_block(Q0, r0, rows, mask, tau)))(
         jnp.asarray(np.stack([rows_ind, rows_dep])))
     assert np.asarray(rb).tolist() == [3, 2]
 
@@ -704,7 +710,9 @@ def test_warm_started_follower_batches_do_not_cycle():
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     from bench_hqp import as_float32, follower_problem, make_solver, perturb, stack
 
-    cold, warm = make_solver(jax, False), make_solver(jax, True)    # the benchmark's own batched solves
+    jit_ns = types.SimpleNamespace(jit=HQP_JIT, vmap=jax.vmap)
+
+    cold, warm = make_solver(jit_ns, False), make_solver(jit_ns, True)    # the benchmark's own batched solves
     cap = 3 * 60 + 10
     for seed in (0, 1):
         rng = np.random.default_rng(seed)

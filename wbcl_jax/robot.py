@@ -12,6 +12,10 @@ ROBOTS_DIR = pathlib.Path(__file__).resolve().parents[1] / "robots"
 LEGS = ("RF", "RM", "RB", "LF", "LM", "LB")
 JOINT_KINDS = ("HAA", "HFE", "KFE")
 JOINT_NAMES = tuple(f"{leg}_{k}" for leg in LEGS for k in JOINT_KINDS)
+# Joint PD gains of the PD follower (the E2E/RMA baseline's training default), the follower's torque
+# hold and fallback, the MPC+WBC baseline's joint PD and the deploy plant's stand: one place.
+JOINT_KP = 80.0  # N m/rad
+JOINT_KD = 2.0  # N m s/rad
 SCENES = {
     "flat": "scene_flat.xml",
     "low_friction": "scene_low_friction.xml",

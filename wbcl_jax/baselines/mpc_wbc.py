@@ -38,7 +38,7 @@ from wbcl_jax.baselines import odometry as O
 from wbcl_jax.dynamics import DynamicsTerms, terms_mujoco
 from wbcl_jax.follower import tasks as T
 from wbcl_jax.follower.config import FollowerConfig, joint_limits, torque_limits, velocity_limits
-from wbcl_jax.robot import load_model, robot_spec
+from wbcl_jax.robot import JOINT_KD, JOINT_KP, load_model, robot_spec
 
 GRAVITY = 9.81
 
@@ -58,8 +58,8 @@ class MPCWBCConfig:
     # ticks between whole-body solves (1: every tick, 500 Hz). In between, the last solve's
     # torques plus joint PD (joint_kp, joint_kd) along its predicted joint trajectory.
     wbc_every: int = 1
-    joint_kp: float = 80.0  # N m/rad (the robot's published PD gains)
-    joint_kd: float = 2.0  # N m s/rad
+    joint_kp: float = JOINT_KP  # N m/rad
+    joint_kd: float = JOINT_KD  # N m s/rad
     body_height: float = 0.18  # m, trunk-origin height target (default pose stands at 0.179)
     stand_speed: float = 0.02  # |command| below this (m/s, rad/s): stand on all six feet
     settle_time: float = 0.2  # s after reset on all six feet before the gait may start
@@ -245,7 +245,7 @@ def wbc_tick(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nom
     ok = (res.status != hqp.STATUS_NUMERICAL) & jnp.all(jnp.isfinite(x))
     tmax = jnp.asarray(lim.tau_max, dt)
     # numerical failure: the follower's PD fallback law towards the standing pose
-    pd = 80.0 * (q_hold - terms.q) - 2.0 * terms.qd
+    pd = cfg.follower.fallback_kp * (q_hold - terms.q) - cfg.follower.fallback_kd * terms.qd
     tau = jnp.clip(jnp.where(ok, jnp.nan_to_num(x[T.TAU]), pd), -tmax, tmax)
     new_warm = jax.tree_util.tree_map(lambda a: a & ok, res.warm)
     its = jnp.concatenate([res.iterations, res.final_iterations[None]]).astype(jnp.int32)

@@ -286,20 +286,6 @@ class _LiveWBC:
         return np.asarray(tau, np.float64), info, self.packing.pack(st)
 
 
-class _ExportedWBC:
-    def __init__(self, exported):
-        self.exp = exported
-        self.config = exported.config
-        self.control_dt = exported.control_dt
-        self.kp, self.kd = float(self.config["kp"]), float(self.config["kd"])
-
-    def init_state(self):
-        return self.exp.init_state()
-
-    def step(self, terms, target, kp, kd, contact, friction, state):
-        return self.exp.step(terms, target, kp, kd, contact, friction, state)
-
-
 def fuse_contacts(p_est, pressure, source: str, threshold: float, scale: float) -> np.ndarray:
     """(6,) stance probabilities for the follower; see the module doc."""
     if source == "estimator":
@@ -363,7 +349,7 @@ class PolicyController:
                 raise ValueError("follower: an exported follower has its config frozen in; "
                                  "do not pass follower_config or overrides")
             self.kind = "wbc"
-            self.follower = _ExportedWBC(follower)
+            self.follower = follower
             self.config = None
         else:
             cfg = follower_config if follower_config is not None else DEPLOYMENT_CONFIG

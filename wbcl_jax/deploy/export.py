@@ -224,6 +224,14 @@ class ExportedFollower:
     def control_dt(self) -> float:
         return float(self.config["control_dt"])
 
+    @property
+    def kp(self) -> float:  # T4's joint gains, frozen in with the config
+        return float(self.config["kp"])
+
+    @property
+    def kd(self) -> float:
+        return float(self.config["kd"])
+
     def init_state(self):
         # On the device once: the ticks then pass back the arrays the call returned.
         return tuple(jax.device_put(a) for a in self.state0)

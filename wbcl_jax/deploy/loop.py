@@ -37,10 +37,9 @@ import numpy as np
 from wbcl_jax import robot as robot_lib
 from wbcl_jax.deploy import sensors as sensors_lib
 from wbcl_jax.deploy.interface import Controller, EpisodeLog
-from wbcl_jax.follower.pd import PDFollower
 
 SPAWN_HEIGHT = 0.19  # m above the terrain: EnvConfig.spawn_height, before the clearance below
-STAND_KP, STAND_KD = PDFollower.kp, PDFollower.kd  # PlantOptions.stand_time's PD: the PD follower's gains
+STAND_KP, STAND_KD = robot_lib.JOINT_KP, robot_lib.JOINT_KD  # PlantOptions.stand_time's PD: the PD follower's gains
 SPAWN_CLEARANCE = 0.005  # m, EnvConfig.spawn_clearance: the trunk is then moved so the lowest foot is this high
 CONTACT_DISTANCE = 0.005  # m, the env's ground-truth contact rule (SafetyConfig.contact_distance)
 _FOOTPRINT = np.stack(np.meshgrid(np.linspace(-0.45, 0.45, 5), np.linspace(-0.45, 0.45, 5)), -1).reshape(-1, 2)

@@ -26,7 +26,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from wbcl_jax.robot import JOINT_NAMES, RobotSpec
+from wbcl_jax.robot import JOINT_KD, JOINT_KP, JOINT_NAMES, RobotSpec
 from wbcl_jax.terramechanics import SOILS
 
 TASKS = ("T1", "T2", "T3", "T4", "T5", "T6", "T7")
@@ -106,10 +106,10 @@ class FollowerConfig:
     # (0.1 rad joint noise) 7 of 16 envs fell within 1.2 s at zero action, 3 with it, 1 with it and
     # EnvConfig.spawn_clearance (docs/design.md, benchmarks/follower_rollouts.py).
     # 0, 0: pure zero-order hold.
-    hold_kp: float = 80.0  # [N m/rad]
-    hold_kd: float = 2.0  # [N m s/rad]
-    fallback_kp: float = 80.0  # PD torque gains used if the QP fails [N m/rad]
-    fallback_kd: float = 2.0  # [N m s/rad]
+    hold_kp: float = JOINT_KP  # [N m/rad]
+    hold_kd: float = JOINT_KD  # [N m s/rad]
+    fallback_kp: float = JOINT_KP  # PD torque gains used if the QP fails [N m/rad]
+    fallback_kd: float = JOINT_KD  # [N m s/rad]
 
     @property
     def horizon(self) -> float:

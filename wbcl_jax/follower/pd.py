@@ -10,14 +10,14 @@ import numpy as np
 from mujoco import mjx
 
 from wbcl_jax.follower.base import FollowerInput
-from wbcl_jax.robot import RobotSpec
+from wbcl_jax.robot import JOINT_KD, JOINT_KP, RobotSpec
 
 
 @dataclasses.dataclass(frozen=True)
 class PDFollower:
     spec: RobotSpec
-    kp: float = 80.0  # N m/rad, the published training default for this robot
-    kd: float = 2.0  # N m s/rad
+    kp: float = JOINT_KP
+    kd: float = JOINT_KD
     name: str = "pd"
 
     def init_state(self):
