@@ -381,17 +381,20 @@ def test_fast_path_compacted_batch_equals_loop(padded, results_f64):
     probs = padded["small"][:150]
     tight = np.array([_tight(p, r0.x[i]) for i, p in enumerate(probs)])
     easy, hard = np.flatnonzero(~tight)[:14], np.flatnonzero(tight)[:2]
-    order = [int(i) for i in np.concatenate([easy[:7], hard[:1], easy[7:], hard[1:]])]   # 16: K = 4
+    # 40 members, the chunk size the fast-path tests compiled (their program is reused): the 14
+    # easy problems cycled, the 2 hard ones at 7 and 39.
+    order = [int(i) for i in np.resize(easy, 38)]
+    order.insert(7, int(hard[0])); order.append(int(hard[1]))
     with x64():
-        args = [jnp.asarray(np.stack([probs[i][j] for i in order])) for j in range(6)]
-        def tiers(A, b, D, f, em, im):  # K = 1, 4, 8 of 16: the 2 refused go to the K = 4 sub-batch
+        args = [np.stack([probs[i][j] for i in order]) for j in range(6)]
+        def tiers(A, b, D, f, em, im):  # K = 1, 4, 20 of 40: the 2 refused go to the K = 4 sub-batch
             return solve([Task(A[k], b[k], D[k], f[k], em[k], im[k]) for k in range(A.shape[0])],
-                         fast_path=True, compact=(0.5, 1 / 16, 0.25))
-        runs = [HQP_JIT(jax.vmap(functools.partial(_one, fast=True)))(*args), HQP_JIT(jax.vmap(tiers))(*args)]
+                         fast_path=True, compact=(0.5, 1 / 40, 0.1))
+        runs = [_batched(False, "f64", True, 0, False)(*args), HQP_JIT(jax.vmap(tiers))(*args)]
     for r in runs:
         r = jax.tree_util.tree_map(np.asarray, r)
         answered = (r.iterations.sum(axis=1) == 0) & (r.final_iterations == 0)
-        assert answered.sum() == 14
+        assert answered.sum() == 38
         np.testing.assert_allclose(r.x, r0.x[order], rtol=1e-8, atol=1e-8)
         for k in range(SMALL[0]):
             np.testing.assert_allclose(r.w[k], r0.w[k][order], rtol=1e-8, atol=1e-8)
@@ -573,10 +576,15 @@ def test_masked_rows_equal_removed_rows():
 
 # ----------------------------------------------------------------------------- unbatched factor reuse
 
-def _unbatched_runs(probs, dtype, warm=None, reuse=True):
+_UNBATCHED = {}
+
+
+def _unbatched_runs(probs, dtype, warm=None, reuse=True, fresh=False):
     """Each problem solved unbatched (``lax.map``: no vmap, so ``solve`` takes its unbatched build,
     which reuses a level's factorisation while the working set and hinge pattern are unchanged).
-    ``reuse=False``: the batched build (refactorise every step) run unbatched, for comparison."""
+    ``reuse=False``: the batched build (refactorise every step) run unbatched, for comparison.
+    One jitted function per (dtype, warm, reuse), shared by the tests; ``fresh``: trace anew
+    (for a caller that patches what ``solve`` calls)."""
     from unittest import mock
 
     from wbcl_jax.hqp import cascade
@@ -595,8 +603,12 @@ def _unbatched_runs(probs, dtype, warm=None, reuse=True):
 
     patch = contextlib.nullcontext() if reuse else mock.patch.object(cascade, "_by_batching", lambda cu, cb: cb)
     ctx = x64() if dtype == "f64" else contextlib.nullcontext()
+    key = (dtype, warm is not None, reuse)
     with ctx, patch:
-        r = HQP_JIT(lambda a: jax.lax.map(one, a))(args)   # a fresh function: traced under the patch
+        # traced under the patch on its first call; the patch is part of the key
+        fn = HQP_JIT(lambda a: jax.lax.map(one, a)) if fresh else _UNBATCHED.setdefault(
+            key, HQP_JIT(lambda a: jax.lax.map(one, a)))
+        r = fn(args)
         return jax.tree_util.tree_map(np.asarray, r)
 
 
@@ -625,14 +637,14 @@ def test_unbatched_factor_reuse_equals_refactorising(padded, dtype):
 
 
 def test_unbatched_equals_batched_and_reuse_triggers(padded, results_f64):
-    """The unbatched build agrees with the batched solve (the suite's reference results) on 100
-    random hierarchies, and it does skip factorisations: counted, fewer than Newton solves (on the
+    """The unbatched build agrees with the batched solve (the suite's reference results) on 60
+    random hierarchies (the factor-reuse test's compiled runs), and it does skip factorisations: counted, fewer than Newton solves (on the
     follower's warm-started deployment problems about half are skipped, docs/hqp.md)."""
     from unittest import mock
 
     from wbcl_jax.hqp import active_set
 
-    n = 100
+    n = 60
     probs = padded["small"][:n]
     r = _unbatched_runs(probs, "f64")
     ref = results_f64["small"]
@@ -650,7 +662,7 @@ def test_unbatched_equals_batched_and_reuse_triggers(padded, results_f64):
 
     with mock.patch.object(active_set, "eqp_factor", counted("factor", active_set.eqp_factor)), \
             mock.patch.object(active_set, "eqp_solve", counted("solve", active_set.eqp_solve)):
-        _unbatched_runs(probs[:20], "f64")
+        _unbatched_runs(probs[:20], "f64", fresh=True)
         jax.effects_barrier()
     assert counts["solve"] > 0
     assert counts["factor"] < counts["solve"], counts   # cold random stacks: ~18 % skipped (242 of 295)
