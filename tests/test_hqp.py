@@ -606,8 +606,11 @@ def _unbatched_runs(probs, dtype, warm=None, reuse=True, fresh=False):
     key = (dtype, warm is not None, reuse)
     with ctx, patch:
         # traced under the patch on its first call; the patch is part of the key
-        fn = HQP_JIT(lambda a: jax.lax.map(one, a)) if fresh else _UNBATCHED.setdefault(
-            key, HQP_JIT(lambda a: jax.lax.map(one, a)))
+        fn = None if fresh else _UNBATCHED.get(key)
+        if fn is None:
+            fn = HQP_JIT(lambda a: jax.lax.map(one, a))
+            if not fresh:
+                _UNBATCHED[key] = fn
         r = fn(args)
         return jax.tree_util.tree_map(np.asarray, r)
 

@@ -506,8 +506,8 @@ def pd_torques(kp, kd, target, sensors: Sensors, tau_max) -> np.ndarray:
 class StandController:
     """Holds the default pose with the PD follower's law and gains (no policy): a plant/loop baseline."""
 
-    kp: float = PDFollower.kp
-    kd: float = PDFollower.kd
+    kp: float = robot_lib.JOINT_KP
+    kd: float = robot_lib.JOINT_KD
     name: str = "stand_pd"
     control_dt: float | None = None
 
