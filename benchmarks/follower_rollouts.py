@@ -6,7 +6,7 @@
   # a shipped policy under the 50 Hz follower with other T4 gains (training.md, "T4 gains")
   python benchmarks/follower_rollouts.py policy --checkpoint checkpoints/flat_pd --kp 100 --kd 20
 
-``stand``: 16 envs, 60 policy steps, Gaussian actions of ``--action-std`` (policy units), every
+``stand``: 16 envs, 60 policy steps (``--envs``, ``--steps``), Gaussian actions of ``--action-std`` (policy units), every
 randomisation on unless ``--no-randomization``; prints terminations and the final trunk heights.
 ``policy``: 32 envs, 100 steps, the deterministic student at a fixed forward command (``--command``, 0.5 m/s); prints
 terminations, velocity error, active-set iterations per solve and the share answered by the fast path.
@@ -44,15 +44,19 @@ def follower(kind, **overrides):
 def stand(a):
     cfg = replace(EnvConfig(scene="flat", history_length=4), randomization={"enabled": not a.no_randomization},
                   spawn_clearance=None if a.no_clearance else EnvConfig.spawn_clearance)
-    hold = {} if a.hold_gains is None else dict(hold_kp=a.hold_gains[0], hold_kd=a.hold_gains[1])
-    env = HexapodEnv(cfg, follower=follower(a.follower, **hold), solves_per_step=a.solves_per_step)
+    over = {} if a.hold_gains is None else dict(hold_kp=a.hold_gains[0], hold_kd=a.hold_gains[1])
+    if a.tie_break is not None:
+        over["tie_break"] = tuple(a.tie_break)
+    env = HexapodEnv(cfg, follower=follower(a.follower, **over), solves_per_step=a.solves_per_step)
     act = (lambda obs, key: a.action_std * jax.random.normal(key, obs["state"].shape[:-1] + (18,)))
     t0 = time.time()
-    r = viz.rollout(env, 60, num_envs=16, act_fn=act, rng=0)
-    term = r.metrics["terminated"]
-    print(f"stand {a.follower} std {a.action_std} hold {a.hold_gains} clearance {not a.no_clearance}: "
-          f"terminations {term.sum():.0f}, envs that fell {int((term.sum(0) > 0).sum())} of 16, "
-          f"final z {np.round(r.qpos[-1, :, 2], 3)}, {time.time() - t0:.0f} s")
+    r = viz.rollout(env, a.steps, num_envs=a.envs, act_fn=act, rng=0)
+    term, it = r.metrics["terminated"], r.metrics["follower_iterations"]
+    print(f"stand {a.follower} std {a.action_std} hold {a.hold_gains} clearance {not a.no_clearance} "
+          f"tie-break {env.follower.config.tie_break if a.follower == 'wbc' else '-'}: "
+          f"terminations {term.sum():.0f}, envs that fell {int((term.sum(0) > 0).sum())} of {a.envs}, "
+          f"iterations mean {it.mean():.2f} max {it.max():.0f}, "
+          f"final z min {r.qpos[-1, :, 2].min():.3f} median {np.median(r.qpos[-1, :, 2]):.3f}, {time.time() - t0:.0f} s")
 
 
 def policy(a):
@@ -62,7 +66,8 @@ def policy(a):
     cfg = replace(pol.cfg.env_config(), commands={"fixed": (a.command, 0.0, 0.0)})
     env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", kp=a.kp, kd=a.kd,
                                             horizon_periods=a.horizon_periods,
-                                            fast_iters=a.fast_iters, warm_start=a.warm_start))
+                                            fast_iters=a.fast_iters, warm_start=a.warm_start,
+                                            **({} if a.tie_break is None else {"tie_break": tuple(a.tie_break)})))
     t0 = time.time()
     m = viz.rollout(env, 100, num_envs=32, act_fn=viz.policy_act_fn(pol)).metrics
     it = m["follower_iterations"]
@@ -84,6 +89,8 @@ def main(argv=None):
     s.add_argument("--hold-gains", type=float, nargs=2, default=None, metavar=("KP", "KD"),
                    help="FollowerConfig.hold_kp/hold_kd (default: the config's; 0 0: pure hold)")
     s.add_argument("--no-clearance", action="store_true", help="spawn the trunk at spawn_height as is")
+    s.add_argument("--envs", type=int, default=16)
+    s.add_argument("--steps", type=int, default=60, help="policy steps (50 Hz)")
     q = sub.add_parser("policy")
     q.add_argument("--checkpoint", required=True)
     q.add_argument("--kp", type=float, default=TRAINING_CONFIG.kp, help="T4 gain [1/s^2]; 0: PD follower")
@@ -95,6 +102,9 @@ def main(argv=None):
                    help="FollowerConfig.fast_iters: primal-dual guess steps per level (0: off)")
     q.add_argument("--warm-start", action="store_true",
                    help="FollowerConfig.warm_start: carry the working sets from one solve to the next")
+    for sp in (s, q):
+        sp.add_argument("--tie-break", nargs="*", default=None, metavar="TASK",
+                        help="FollowerConfig.tie_break (default: the config's; none: off)")
     a = p.parse_args(argv)
     (stand if a.mode == "stand" else policy)(a)
 

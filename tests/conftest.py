@@ -15,10 +15,59 @@ OPT_FLAG = "--xla_backend_optimization_level"
 if OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_FLAG}=0".strip()
 
+import gc  # noqa: E402
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 N_ENVS = 2  # every test that uses the compiled env functions uses this batch size
+
+
+# XLA's CPU runtime keeps each compiled kernel in memory mappings of its own (~3 per kernel, ~1000
+# for one env-step program), and the executables stay alive in JAX's caches. Over the suite's
+# ~1400 compiles one process reached Linux's default vm.max_map_count (65530) and the next compile
+# segfaulted (2026-12-18, CI and a fresh clone, in test_rl after test_notebooks; 63.9k maps there).
+# So: between modules, once the process holds more than half the limit, drop JAX's compiled
+# executables (later modules recompile what they reuse); within a module only when close to it.
+def _map_count() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux: no such limit to guard
+        return 0
+
+
+def _map_limit() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 0
+
+
+MAP_LIMIT = _map_limit()
+
+
+def release_compiled_if_over(fraction: float) -> bool:
+    """Clears JAX's caches (compiled executables included) if the process's memory mappings
+    exceed ``fraction`` of vm.max_map_count. Returns whether it did."""
+    if not MAP_LIMIT or _map_count() <= fraction * MAP_LIMIT:
+        return False
+    jax.clear_caches()
+    gc.collect()
+    return True
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _bound_memory_maps_between_modules():
+    yield
+    release_compiled_if_over(0.5)
+
+
+@pytest.fixture(autouse=True)
+def _bound_memory_maps_within_a_module():
+    yield
+    release_compiled_if_over(0.85)
 
 
 @pytest.fixture(scope="session")

@@ -144,7 +144,7 @@ def test_config_files_and_reprioritisation(robot, tmp_path):
     q = tmp_path / "c.json"
     q.write_text(json.dumps({"stack": [["T1", "T2", "T3"], ["T4"]], "tie_break": []}))
     assert load_config(q).levels == (("T1", "T2", "T3"), ("T4",))
-    assert TRAINING_CONFIG.levels == (("T1", "T2", "T3"), ("T4",), ("T5",))
+    assert TRAINING_CONFIG.levels == (("T1", "T2", "T3"), ("T4",), ("T5", "T6"))
 
 
 # --- task assembly against the physics ------------------------------------------------------
@@ -432,12 +432,13 @@ def test_hold_torque_tracks_the_solves_predicted_motion(robot):
 @pytest.mark.slow
 def test_randomised_spawns_stand_with_the_50hz_follower():
     """Training env, whole-body follower once per policy step, every randomisation on, zero action.
-    Before the hold feedback and the spawn clearance, 7 of 16 envs fell within 1.2 s."""
+    Before the hold feedback and the spawn clearance, 7 of 16 envs fell within 1.2 s; with them but
+    T5 alone as the tie-break, 1 of these 16 (feet assumed to pull on the ground lift off)."""
     from wbcl_jax.envs import EnvConfig, HexapodEnv
 
     m = load_model("flat")
     env = HexapodEnv(EnvConfig(scene="flat", history_length=4), follower=WholeBodyFollower(robot_spec(m)))
-    n = 8
+    n = 16
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
     feet = np.asarray(s.pipeline_state.site_xpos[:, env.spec.foot_site_ids, 2]) - env.spec.foot_radius
     np.testing.assert_allclose(feet.min(axis=1), env.cfg.spawn_clearance, atol=1e-5)  # lowest foot just clear

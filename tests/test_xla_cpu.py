@@ -55,3 +55,32 @@ def test_started_backend_warns_instead(fresh):
     with pytest.warns(RuntimeWarning, match="could not be set"):
         assert not _xla_cpu.apply()
     assert "XLA_FLAGS" not in os.environ
+
+
+def test_compiled_programs_are_released_when_memory_maps_run_high(monkeypatch):
+    """conftest's guard against vm.max_map_count: it drops JAX's executables above the threshold."""
+    import gc
+    import sys
+
+    import conftest
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    if sys.platform.startswith("linux"):
+        assert conftest.MAP_LIMIT > 0
+    fns = [jax.jit(lambda x, k=k: jnp.sin(x) * k + x @ x) for k in range(1, 21)]
+    x = jnp.eye(3)
+    jax.clear_caches()  # a baseline free of earlier modules' executables, which gc may drop meanwhile
+    gc.collect()
+    before = conftest._map_count()
+    for f in fns:
+        f(x).block_until_ready()
+    held = conftest._map_count()
+    assert held - before >= 40  # each executable's kernels sit in mappings of their own
+    monkeypatch.setattr(conftest, "MAP_LIMIT", 100 * held)
+    assert not conftest.release_compiled_if_over(0.5)  # far below: nothing dropped
+    monkeypatch.setattr(conftest, "MAP_LIMIT", held)
+    assert conftest.release_compiled_if_over(0.5)
+    assert conftest._map_count() < held - 20
+    np.testing.assert_allclose(fns[3](x), np.sin(np.eye(3)) * 4 + np.eye(3), rtol=1e-6)  # recompiles

@@ -44,11 +44,14 @@ DEPLOYMENT_STACK: tuple[tuple[str, ...], ...] = (("T1", "T2", "T3"), ("T4",), ("
 class FollowerConfig:
     # Priority levels, highest first; each a tuple of task names.
     stack: tuple[tuple[str, ...], ...] = TRAINING_STACK
-    # Levels appended below the stack for the freedom it leaves (the contact forces and base
+    # One level appended below the stack for the freedom it leaves (the contact forces and base
     # acceleration are not fixed by T1-T4: the training stack alone would pick the minimum-norm
     # force, 0, i.e. torques for a robot in free fall). A task already in the stack is skipped.
-    # Being lowest, it cannot degrade any level of the stack. () turns it off.
-    tie_break: tuple[str, ...] = ("T5",)
+    # Being lowest, it cannot degrade any level of the stack. () turns it off. T6 with T5 keeps the
+    # assumed forces pushing (and inside the friction cone): with T5 alone the solve may assume a
+    # foot pulls on the ground, the foot lifts instead, and randomised spawns fell at zero action
+    # (10 of 32 against 0 of 32, fewer active-set iterations too: docs/design.md).
+    tie_break: tuple[str, ...] = ("T5", "T6")
     control_dt: float = 0.02  # follower period [s]: 50 Hz in training, 0.002 in deployment
     horizon_periods: int = 10  # T2's deceleration horizon Delta t = horizon_periods * control_dt
     kp: float = 400.0  # default acceleration gains of T4: qdd* = kp (a - q) - kd qd [1/s^2]
