@@ -72,7 +72,8 @@ def policy(a):
     m = viz.rollout(env, 100, num_envs=32, act_fn=viz.policy_act_fn(pol)).metrics
     it = m["follower_iterations"]
     print(f"{a.checkpoint} command {a.command} m/s, kp {a.kp} kd {a.kd} T2 horizon {a.horizon_periods} periods, "
-          f"fast_iters {a.fast_iters}, warm start {a.warm_start}: terminations {m['terminated'].sum():.0f}, "
+          f"fast_iters {a.fast_iters}, warm start {a.warm_start}, "
+          f"tie-break {env.follower.config.tie_break if a.kp else '-'}: terminations {m['terminated'].sum():.0f}, "
           f"velocity error (2nd half) {m['lin_vel_error'][50:].mean():.3f} m/s, iterations mean {it.mean():.2f} "
           f"p90 {np.percentile(it, 90):.0f} max {it.max():.0f}, fast path {np.mean(it == 0):.2f}, "
           f"mean max torque {m['max_torque'].mean():.1f} N m, {time.time() - t0:.0f} s")
