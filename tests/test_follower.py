@@ -433,7 +433,8 @@ def test_hold_torque_tracks_the_solves_predicted_motion(robot):
 def test_randomised_spawns_stand_with_the_50hz_follower():
     """Training env, whole-body follower once per policy step, every randomisation on, zero action.
     Before the hold feedback and the spawn clearance, 7 of 16 envs fell within 1.2 s; with them but
-    T5 alone as the tie-break, 1 of these 16 (feet assumed to pull on the ground lift off)."""
+    T5 alone as the tie-break, 1 of these 16 within 1.2 s (XLA -O0 and -O3 alike, not the same env;
+    feet assumed to pull on the ground lift off)."""
     from wbcl_jax.envs import EnvConfig, HexapodEnv
 
     m = load_model("flat")
