@@ -34,9 +34,13 @@ from wbcl_jax.follower.config import TRAINING_CONFIG  # noqa: E402
 from wbcl_jax.follower.wbc import WholeBodyFollower  # noqa: E402
 
 
-def follower(kind, **overrides):
+def follower(kind, tie_break=None, **overrides):
+    """The env's follower: None (PD) or the training-config WBC with ``overrides``; ``tie_break``
+    (the --tie-break list) replaces the config's tie-break level unless None."""
     if kind == "pd":
         return None  # the env's default PD follower
+    if tie_break is not None:
+        overrides["tie_break"] = tuple(tie_break)
     spec = robot_lib.robot_spec(robot_lib.load_model("flat"))
     return WholeBodyFollower(spec, dataclasses.replace(TRAINING_CONFIG, **overrides))
 
@@ -44,10 +48,8 @@ def follower(kind, **overrides):
 def stand(a):
     cfg = replace(EnvConfig(scene="flat", history_length=4), randomization={"enabled": not a.no_randomization},
                   spawn_clearance=None if a.no_clearance else EnvConfig.spawn_clearance)
-    over = {} if a.hold_gains is None else dict(hold_kp=a.hold_gains[0], hold_kd=a.hold_gains[1])
-    if a.tie_break is not None:
-        over["tie_break"] = tuple(a.tie_break)
-    env = HexapodEnv(cfg, follower=follower(a.follower, **over), solves_per_step=a.solves_per_step)
+    hold = {} if a.hold_gains is None else dict(hold_kp=a.hold_gains[0], hold_kd=a.hold_gains[1])
+    env = HexapodEnv(cfg, follower=follower(a.follower, a.tie_break, **hold), solves_per_step=a.solves_per_step)
     act = (lambda obs, key: a.action_std * jax.random.normal(key, obs["state"].shape[:-1] + (18,)))
     t0 = time.time()
     r = viz.rollout(env, a.steps, num_envs=a.envs, act_fn=act, rng=0)
@@ -64,10 +66,9 @@ def policy(a):
 
     pol = Policy.from_checkpoint(a.checkpoint)
     cfg = replace(pol.cfg.env_config(), commands={"fixed": (a.command, 0.0, 0.0)})
-    env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", kp=a.kp, kd=a.kd,
+    env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", a.tie_break, kp=a.kp, kd=a.kd,
                                             horizon_periods=a.horizon_periods,
-                                            fast_iters=a.fast_iters, warm_start=a.warm_start,
-                                            **({} if a.tie_break is None else {"tie_break": tuple(a.tie_break)})))
+                                            fast_iters=a.fast_iters, warm_start=a.warm_start))
     t0 = time.time()
     m = viz.rollout(env, 100, num_envs=32, act_fn=viz.policy_act_fn(pol)).metrics
     it = m["follower_iterations"]
