@@ -84,3 +84,47 @@ def test_compiled_programs_are_released_when_memory_maps_run_high(monkeypatch):
     assert conftest.release_compiled_if_over(0.5)
     assert conftest._map_count() < held - 20
     np.testing.assert_allclose(fns[3](x), np.sin(np.eye(3)) * 4 + np.eye(3), rtol=1e-6)  # recompiles
+
+
+def test_compiled_cache_is_lru_and_eviction_frees_the_executable():
+    """The package's process-level caches of compiled programs are bounded (``_compiled_cache``):
+    the least recently used entry goes first, and once evicted its executable's mappings go too."""
+    import gc
+    import sys
+
+    import conftest
+    import jax
+    import jax.numpy as jnp
+
+    from wbcl_jax._compiled_cache import CompiledCache
+
+    with pytest.raises(ValueError, match="maxsize"):
+        CompiledCache(0)
+    made = []
+    cache = CompiledCache(maxsize=2)
+
+    def maker(k):
+        return lambda: made.append(k) or f"v{k}"
+
+    assert cache.get("a", maker("a")) == "va" and cache.get("b", maker("b")) == "vb"
+    assert cache.get("a", maker("a")) == "va"  # a hit: "a" is now the most recent
+    cache.get("c", maker("c"))  # evicts "b", the least recently used
+    assert made == ["a", "b", "c"] and "a" in cache and "b" not in cache and len(cache) == 2
+    cache.get("b", maker("b"))
+    assert made[-1] == "b" and "a" not in cache
+
+    if not sys.platform.startswith("linux"):
+        return
+    x = jnp.eye(3)
+    progs = CompiledCache(maxsize=1)
+    jax.clear_caches()
+    gc.collect()
+    before = conftest._map_count()
+    progs.get(1, lambda: jax.jit(lambda v: jnp.cos(v) @ v + 1.0))(x).block_until_ready()
+    held = conftest._map_count()
+    assert held > before
+    # A new entry evicts the old jitted function; with it gone its executable is released
+    # (jax.jit's own cache is keyed weakly on the function).
+    progs.get(2, lambda: (lambda v: v))
+    gc.collect()
+    assert conftest._map_count() < held

@@ -42,6 +42,8 @@ if platform.system() == "Linux" and "MUJOCO_GL" not in os.environ:
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from wbcl_jax._compiled_cache import CompiledCache  # noqa: E402
+
 # ------------------------------------------------------------------------------------------ rendering
 
 DEFAULT_DISTANCE = 1.6  # m from the tracked body
@@ -257,8 +259,9 @@ def policy_act_fn(policy, student: bool = True) -> ActFn:
     return lambda obs, key: act(obs)[0]
 
 
-_ROLLOUT_CACHE: dict = {}
-_RESET_CACHE: dict = {}
+# Values keep env and act_fn alive, so the ids in the keys stay unique while an entry lives.
+_ROLLOUT_CACHE = CompiledCache(maxsize=8)
+_RESET_CACHE = CompiledCache(maxsize=4)
 _ZERO_ACT: ActFn | None = None
 
 
@@ -281,7 +284,7 @@ def rollout(env, n_steps: int, *, num_envs: int = 1, act_fn: ActFn | None = None
     if state is not None:
         num_envs = int(jax.tree_util.tree_leaves(state.obs)[0].shape[0])
     ck = (id(env), id(act_fn), int(n_steps), int(num_envs), obs_keys)
-    if ck not in _ROLLOUT_CACHE:
+    def make_run():
         step = jax.vmap(env.step)
 
         def record(s):
@@ -296,12 +299,12 @@ def rollout(env, n_steps: int, *, num_envs: int = 1, act_fn: ActFn | None = None
             _, out = jax.lax.scan(body, s0, jax.random.split(k, n_steps))
             return record(s0), out
 
-        _ROLLOUT_CACHE[ck] = (env, act_fn, jax.jit(run))  # env, act_fn kept alive: their ids stay unique
-    run = _ROLLOUT_CACHE[ck][2]
-    if state is None:
-        if id(env) not in _RESET_CACHE:  # the reset program is shared by every act_fn and length
-            _RESET_CACHE[id(env)] = (env, jax.jit(jax.vmap(env.reset)))
-        state = _RESET_CACHE[id(env)][1](jax.random.split(k_reset, num_envs))
+        return env, act_fn, jax.jit(run)
+
+    run = _ROLLOUT_CACHE.get(ck, make_run)[2]
+    if state is None:  # the reset program is shared by every act_fn and length
+        reset = _RESET_CACHE.get(id(env), lambda: (env, jax.jit(jax.vmap(env.reset))))[1]
+        state = reset(jax.random.split(k_reset, num_envs))
     s0 = state
     first, (rec, actions, reward, done, metrics) = jax.device_get(run(s0, k_roll))
 

@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from wbcl_jax import hqp
+from wbcl_jax._compiled_cache import CompiledCache
 from wbcl_jax import terramechanics as tm
 from wbcl_jax.baselines import gait as G
 from wbcl_jax.baselines import mpc as M
@@ -253,16 +254,13 @@ def wbc_tick(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nom
                    p_swing=refs["p_swing"], a_swing=refs["a_swing"], a_base=refs["a_base"])
 
 
-_CACHE: dict = {}
+_CACHE = CompiledCache(maxsize=4)
 
 
 def _compiled(cfg: MPCWBCConfig, lim: T.Limits, key):
     """jit-compiled (mpc, tick) for a config; shared by controllers of the same config and model."""
-    if key not in _CACHE:
-        mpc_fn = jax.jit(functools.partial(mpc_step, cfg))
-        tick_fn = jax.jit(functools.partial(wbc_tick, cfg, lim))
-        _CACHE[key] = (mpc_fn, tick_fn)
-    return _CACHE[key]
+    return _CACHE.get(key, lambda: (jax.jit(functools.partial(mpc_step, cfg)),
+                                    jax.jit(functools.partial(wbc_tick, cfg, lim))))
 
 
 class MPCWBCController:

@@ -38,6 +38,7 @@ import mujoco
 import numpy as np
 
 from wbcl_jax import dynamics
+from wbcl_jax._compiled_cache import CompiledCache
 from wbcl_jax import robot as robot_lib
 from wbcl_jax.deploy.config import CONTACT_SOURCES, DeployConfig, follower_config_from_dict, read_file
 from wbcl_jax.deploy.interface import Sensors
@@ -236,19 +237,19 @@ class _LiveWBC:
     two flat arrays kept as the jitted call's own outputs, one small output vector pulled back (see
     ``packed_tick``). Three arguments and three outputs instead of 1 + 15 and 1 + 15."""
 
-    _cache: dict = {}
+    _cache = CompiledCache(maxsize=8)
 
     def __init__(self, spec, config: FollowerConfig):
         import jax
 
         from wbcl_jax.follower.wbc import WholeBodyFollower
 
-        key = config
-        if key not in self._cache:
+        def make():
             wbc = WholeBodyFollower(spec, config)
             packing = StatePacking(wbc.init_state())
-            self._cache[key] = (wbc, packing, jax.jit(wbc.solve_terms), jax.jit(packed_tick(wbc, packing)))
-        self.wbc, self.packing, self._solve, self._tick = self._cache[key]
+            return wbc, packing, jax.jit(wbc.solve_terms), jax.jit(packed_tick(wbc, packing))
+
+        self.wbc, self.packing, self._solve, self._tick = self._cache.get(config, make)
         self.config = config
         self.control_dt = config.control_dt
         self.kp, self.kd = config.kp, config.kd

@@ -81,7 +81,7 @@ def mechanical_joint_range() -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- hazards
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=8)  # bounded: live executables cost memory mappings (see _compiled_cache)
 def _hazard_scan(cfg: SafetyConfig):
     import jax
 

@@ -35,6 +35,7 @@ from brax.training import types as brax_types
 from brax.training.acme import running_statistics
 from flax import struct
 
+from wbcl_jax._compiled_cache import CompiledCache
 from wbcl_jax.rl import losses
 from wbcl_jax.rl.config import TrainConfig
 from wbcl_jax.rl.networks import NORM_KEYS, Networks, estimate_to_features
@@ -364,7 +365,7 @@ def host_metrics(metrics) -> dict[str, float]:
     return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
 
-_TRAINERS: dict = {}
+_TRAINERS = CompiledCache(maxsize=4)
 _LOOP_ONLY = ("name", "total_steps", "log_every", "checkpoint_every", "keep_checkpoints")
 
 
@@ -373,9 +374,7 @@ def get_trainer(cfg: TrainConfig, devices: int | None = None) -> Trainer:
     # Fields that only steer the host loop do not change the compiled step.
     d = {k: v for k, v in cfg.to_dict().items() if k not in _LOOP_ONLY}
     key = (json.dumps(d, sort_keys=True, default=str), devices or 1)
-    if key not in _TRAINERS:
-        _TRAINERS[key] = Trainer(cfg, devices=devices)
-    return _TRAINERS[key]
+    return _TRAINERS.get(key, lambda: Trainer(cfg, devices=devices))
 
 
 def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float | None = None,
