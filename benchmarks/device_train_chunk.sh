@@ -13,6 +13,9 @@
 set -u
 cfg=$1; minutes=$2; from=${3:-}; [ "$from" = "-" ] && from=; shift $(( $# < 3 ? $# : 3 ))
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
+# A persistent compile cache in the (ignored) checkout: the device keeps ignored files between calls on a
+# warm machine, so the next chunk of the same config skips the 2-3 minute compile.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jaxcache} JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=5
 OUT=${OUT:-out}; mkdir -p "$OUT"
 run=/tmp/train_chunk
 rm -rf "$run" "$OUT/learner"
