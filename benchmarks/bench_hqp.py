@@ -156,6 +156,7 @@ def main():
     ap.add_argument("--n-lat", type=int, default=None, help="problems for the CPU latency rows")
     args = ap.parse_args()
 
+    import wbcl_jax  # noqa: F401  (first: it sets its XLA CPU flag before JAX starts a backend)
     import jax
     import jax.numpy as jnp
     rng = np.random.default_rng(0)
