@@ -9,7 +9,8 @@
 #   bash benchmarks/device_train_chunk.sh CONFIG MINUTES [LEARNER_DIR|-] [TRAIN OPTIONS...]
 # ('-': no learner to start from; the options go to wbcl_jax.train, e.g. --set wbc.max_iter=6)
 # Here, between chunks: mkdir -p .ckpt/flat && tar xf /work/.device/N/learner.tar -C .ckpt/flat
-# and carry [".whl", ".ckpt"] with LEARNER_DIR=.ckpt/flat/learner on the next call.
+# and carry [".whl", ".ckpt"] with LEARNER_DIR=.ckpt/flat/learner on the next call
+# (and mkdir -p .jaxcache && tar xf /work/.device/N/jaxcache.tar -C .jaxcache; carry ".jaxcache" too).
 set -u
 cfg=$1; minutes=$2; from=${3:-}; [ "$from" = "-" ] && from=; shift $(( $# < 3 ? $# : 3 ))
 export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
@@ -24,6 +25,14 @@ python3 -m wbcl_jax.train --config "$cfg" --out "$run" --chunk-minutes "$minutes
   --no-progress --learner-out "$OUT/learner" "${init[@]}" "$@" 2>&1 | grep -v -i -E "warp|^WARNING" | tail -20
 cp "$run/metrics.jsonl" "$run/status.json" "$OUT/" 2>/dev/null
 (cd "$OUT" && [ -d learner ] && tar cf learner.tar learner && rm -rf learner)
+# The compile cache comes back too when it fits one returned file (carry .jaxcache on the next call:
+# a fresh machine of the same card kind then skips the compile as well).
+cache=$JAX_COMPILATION_CACHE_DIR
+if [ -d "$cache" ]; then
+  mb=$(du -sm "$cache" | cut -f1)
+  if [ "$mb" -lt 15 ]; then tar cf "$OUT/jaxcache.tar" -C "$cache" . && echo "compile cache: ${mb} MiB -> \$OUT/jaxcache.tar"
+  else echo "compile cache: ${mb} MiB, too big to bring back"; fi
+fi
 python3 - "$run/metrics.jsonl" <<'EOF'
 import json, sys
 keys = ("env/reward", "env/lin_vel_error", "perf/env_steps_per_s", "curriculum/cmd_progress",
