@@ -68,12 +68,13 @@ def policy(a):
     cfg = replace(pol.cfg.env_config(), commands={"fixed": (a.command, 0.0, 0.0)})
     env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", a.tie_break, kp=a.kp, kd=a.kd,
                                             horizon_periods=a.horizon_periods,
-                                            fast_iters=a.fast_iters, warm_start=a.warm_start))
+                                            fast_iters=a.fast_iters, warm_start=a.warm_start,
+                                            max_iter=a.max_iter, batch_stop=a.batch_stop))
     t0 = time.time()
     m = viz.rollout(env, 100, num_envs=32, act_fn=viz.policy_act_fn(pol)).metrics
     it = m["follower_iterations"]
     print(f"{a.checkpoint} command {a.command} m/s, kp {a.kp} kd {a.kd} T2 horizon {a.horizon_periods} periods, "
-          f"fast_iters {a.fast_iters}, warm start {a.warm_start}, "
+          f"fast_iters {a.fast_iters}, warm start {a.warm_start}, max_iter {a.max_iter}, batch_stop {a.batch_stop}, "
           f"tie-break {env.follower.config.tie_break if a.kp else '-'}: terminations {m['terminated'].sum():.0f}, "
           f"velocity error (2nd half) {m['lin_vel_error'][50:].mean():.3f} m/s, iterations mean {it.mean():.2f} "
           f"p90 {np.percentile(it, 90):.0f} max {it.max():.0f}, fast path {np.mean(it == 0):.2f}, "
@@ -104,6 +105,10 @@ def main(argv=None):
                    help="FollowerConfig.fast_iters: primal-dual guess steps per level (0: off)")
     q.add_argument("--warm-start", action="store_true",
                    help="FollowerConfig.warm_start: carry the working sets from one solve to the next")
+    q.add_argument("--max-iter", type=int, default=TRAINING_CONFIG.max_iter,
+                   help="FollowerConfig.max_iter: active-set iterations per level (capped: a feasible iterate)")
+    q.add_argument("--batch-stop", type=float, default=TRAINING_CONFIG.batch_stop,
+                   help="FollowerConfig.batch_stop: a level of the batch ends once at most this fraction iterates")
     for sp in (s, q):
         sp.add_argument("--tie-break", nargs="*", default=None, metavar="TASK",
                         help="FollowerConfig.tie_break (default: the config's; none: off)")
