@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU A/B of FollowerConfig.batch_stop in one device command (docs/hqp.md, "The batch's iteration tail"):
-# the training step's env steps/s with flat_stiff.json as is (max_iter 16, batch_stop 0.05) and with the
+# the training step's env steps/s with flat_stiff.json as is (max_iter 5, batch_stop 0.05) and with the
 # follower's defaults (max_iter 12, batch_stop 0), then the follower alone on 4096 random-target states.
 # Usage on the device machine, from the repo root, after installing .whl (docs/benchmarks.md).
 set -u
@@ -20,4 +20,4 @@ for c in stiff_default stiff_stop; do
 done
 echo "=== follower"
 timeout 170 python3 benchmarks/bench_follower.py --envs 4096 --reps 3 --no-single --only-follower --target-spread 0.3 \
-  --max-iter 12,16 --batch-stop 0,0.05 --out "$OUT/follower_batch_stop.json" 2>&1 | grep -E "max_iter|rror"
+  --max-iter 5,12,16 --batch-stop 0,0.05 --out "$OUT/follower_batch_stop.json" 2>&1 | grep -E "max_iter|rror"
