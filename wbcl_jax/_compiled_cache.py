@@ -37,6 +37,3 @@ class CompiledCache:
 
     def __len__(self) -> int:
         return len(self._data)
-
-    def clear(self) -> None:
-        self._data.clear()
