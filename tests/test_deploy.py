@@ -666,3 +666,21 @@ def test_cli(ckpt, tmp_path, capsys):
     assert "joint_range" in capsys.readouterr().err
     rc = main(["--checkpoint", str(ckpt), "--export", str(tmp_path / "exp"), "--export-only"])
     assert rc == 0 and (tmp_path / "exp" / "policy.zip").is_file() and (tmp_path / "exp" / "follower.zip").is_file()
+
+
+def test_live_wbc_compiled_tick_is_shared_per_spec_and_config(spec):
+    """The compiled deployment tick is shared by controllers of the same robot and follower
+    config, and not by a robot whose limits differ (they are constants of the compiled tick)."""
+    import dataclasses
+
+    from wbcl_jax.deploy.controllers import _LiveWBC
+    from wbcl_jax.follower.config import DEPLOYMENT_CONFIG
+
+    a, b = _LiveWBC(spec, DEPLOYMENT_CONFIG), _LiveWBC(dataclasses.replace(spec), DEPLOYMENT_CONFIG)
+    assert a._tick is b._tick and a.wbc is b.wbc
+    weaker = dataclasses.replace(spec, torque_limit=0.5 * spec.torque_limit)
+    c = _LiveWBC(weaker, DEPLOYMENT_CONFIG)
+    assert c._tick is not a._tick
+    np.testing.assert_array_equal(c.wbc.spec.torque_limit, 0.5 * spec.torque_limit)
+    assert spec.key() == dataclasses.replace(spec).key() != weaker.key()
+    hash(spec.key())

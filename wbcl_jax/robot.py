@@ -85,6 +85,15 @@ class RobotSpec:
     def n_feet(self) -> int:
         return len(self.foot_site_ids)
 
+    def key(self) -> tuple:
+        """A hashable value equal for specs with equal fields (the arrays by dtype, shape and
+        bytes): the key under which compiled programs built from this spec are cached."""
+        def frozen(v):
+            if isinstance(v, np.ndarray):
+                return (v.dtype.str, v.shape, v.tobytes())
+            return v
+        return tuple(frozen(getattr(self, f.name)) for f in dataclasses.fields(self))
+
 
 def robot_spec(model: mujoco.MjModel) -> RobotSpec:
     """Validates ``model`` and returns its spec; raises RobotModelError naming what is missing."""

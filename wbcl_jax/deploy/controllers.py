@@ -232,7 +232,8 @@ def packed_tick(wbc, packing: StatePacking | None = None):
 
 
 class _LiveWBC:
-    """``WholeBodyFollower.solve_terms`` jitted once per config (shared by all controllers), called
+    """``WholeBodyFollower.solve_terms`` jitted once per robot spec and config (shared by all
+    controllers; the spec's limits are constants of the compiled tick), called
     as one packed tick: the inputs packed into one float32 buffer, the follower state packed into
     two flat arrays kept as the jitted call's own outputs, one small output vector pulled back (see
     ``packed_tick``). Three arguments and three outputs instead of 1 + 15 and 1 + 15."""
@@ -249,7 +250,7 @@ class _LiveWBC:
             packing = StatePacking(wbc.init_state())
             return wbc, packing, jax.jit(wbc.solve_terms), jax.jit(packed_tick(wbc, packing))
 
-        self.wbc, self.packing, self._solve, self._tick = self._cache.get(config, make)
+        self.wbc, self.packing, self._solve, self._tick = self._cache.get((spec.key(), config), make)
         self.config = config
         self.control_dt = config.control_dt
         self.kp, self.kd = config.kp, config.kd
