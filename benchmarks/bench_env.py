@@ -51,6 +51,13 @@ def bench(n_envs: int, scene: str, steps: int, auto_reset: bool = True) -> dict:
             "ratio": env_sps / phys_sps, "compile_env_s": c_env, "compile_physics_s": c_phys}
 
 
+def _efc_rows(d) -> int | None:
+    """Constraint rows MJX allocates (contacts and limits): what its solver's cost scales with."""
+    impl = getattr(d, "_impl", d)
+    efc = getattr(impl, "efc_J", None)
+    return None if efc is None else int(efc.shape[0])
+
+
 def bare_variants(n_envs: int, steps: int) -> list[dict]:
     """Bare physics of model variants, to see what sets the physics cost: foot bodies fused into the
     shanks (as MuJoCo's URDF import does), elliptic instead of pyramidal friction cones, joint-limit
@@ -59,23 +66,28 @@ def bare_variants(n_envs: int, steps: int) -> list[dict]:
 
     from wbcl_jax import robot
 
-    variants = [  # (fused feet, cone, joint limits, precision, sensors)
-        (False, "pyramidal", True, "highest", False), (False, "pyramidal", True, "highest", True),
-        (False, "pyramidal", True, "default", False),
-        (True, "pyramidal", True, "highest", False), (True, "elliptic", True, "highest", False),
-        (True, "pyramidal", False, "highest", False), (True, "elliptic", False, "default", False),
+    # (fused feet, cone, joint limits, precision, sensors, armature scale). The two never measured on
+    # a GPU (joint limits off, armature 0 on our own model) come right after the baseline, so a run
+    # cut by its time cap still answers them.
+    variants = [
+        (False, "pyramidal", True, "highest", False, 1.0), (False, "pyramidal", False, "highest", False, 1.0),
+        (False, "pyramidal", True, "highest", False, 0.0), (False, "pyramidal", False, "highest", False, 0.0),
+        (False, "pyramidal", True, "highest", True, 1.0), (False, "pyramidal", True, "default", False, 1.0),
+        (True, "pyramidal", True, "highest", False, 1.0), (True, "elliptic", True, "highest", False, 1.0),
+        (True, "pyramidal", False, "highest", False, 1.0),
     ]
     rows = []
-    for fuse, cone, limits, precision, sensors in variants:
+    for fuse, cone, limits, precision, sensors, armature in variants:
         spec = mujoco.MjSpec.from_file(str(robot.scene_path("flat")))
         if not sensors:  # as the env steps it (envs/hexapod.py, mjx_model)
             spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         spec.compiler.fusestatic = fuse
         if cone == "elliptic":
             spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-        if not limits:
-            for j in spec.joints:
+        for j in spec.joints:
+            if not limits:
                 j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+            j.armature = j.armature * armature
         m = spec.compile()
         mx = mjx.put_model(m)
         d0 = mjx.make_data(mx).replace(qpos=jnp.asarray(m.qpos0).at[2].set(0.19))
@@ -90,6 +102,7 @@ def bare_variants(n_envs: int, steps: int) -> list[dict]:
         with jax.default_matmul_precision(precision):
             t, c = timeit(physics, data, repeats=3)
         rows.append({"envs": n_envs, "fused_feet": fuse, "cone": cone, "joint_limits": limits, "sensors": sensors,
+                     "armature_scale": armature, "efc_rows": _efc_rows(d0),
                      "nbody": m.nbody,
                      "precision": precision, "bare_physics_steps_per_s": n_envs * steps / t, "compile_s": c})
         print(rows[-1], flush=True)
@@ -104,12 +117,13 @@ def main():
     p.add_argument("--quick", action="store_true", help="tiny CPU run")
     p.add_argument("--no-reset-variant", action="store_true", help="also time the env without auto-reset")
     p.add_argument("--variants", action="store_true", help="only bare physics of model/precision variants")
+    p.add_argument("--variant-envs", type=int, default=4096, help="batch of the --variants rows")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     if a.variants:
-        rows = bare_variants(4096 if not a.quick else 8, 100 if not a.quick else 5)
-        print(markdown_table(rows, ["envs", "fused_feet", "cone", "joint_limits", "sensors", "nbody", "precision",
-                                    "bare_physics_steps_per_s"]))
+        rows = bare_variants(a.variant_envs if not a.quick else 8, 100 if not a.quick else 5)
+        print(markdown_table(rows, ["envs", "fused_feet", "cone", "joint_limits", "sensors", "armature_scale",
+                                    "efc_rows", "nbody", "precision", "bare_physics_steps_per_s"]))
         write_json(a.out, {"machine": machine(), "rows": rows})
         return
     if a.quick:

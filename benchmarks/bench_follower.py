@@ -156,6 +156,26 @@ def bench_single(m, spec, wbc, reps, spread=0.3):
         np.asarray(tau)
         ts.append(time.perf_counter() - t0)
     out["deploy_step_ms"] = statistics.median(ts) * 1e3
+    # what the 500 Hz loop runs (deploy.controllers): C terms packed into one buffer, the packed
+    # jitted tick with the follower state kept as its own outputs, the small output vector decoded.
+    # The row above converts every term to a device array separately, which costs more than the solve.
+    from wbcl_jax.deploy.controllers import PACK_SIZE, StatePacking, decode_output, pack_inputs, packed_tick
+    packing = StatePacking(wbc.init_state())
+    tick = jax.jit(packed_tick(wbc, packing))
+    pst = jax.device_put(packing.pack(wbc.init_state()))
+    buf = np.empty(PACK_SIZE, np.float32)
+    np_inp = jax.tree_util.tree_map(np.asarray, inp)
+    args = (np_inp.target, np_inp.kp, np_inp.kd, np_inp.contact, np_inp.friction)
+    for _ in range(3):
+        o, *pst = tick(pack_inputs(dyn.terms_mujoco(m, d, spec), *args, buf), *pst)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        o, *pst = tick(pack_inputs(dyn.terms_mujoco(m, d, spec), *args, buf), *pst)
+        decode_output(o)
+        ts.append(time.perf_counter() - t0)
+    out["packed_tick_ms"] = statistics.median(ts) * 1e3
+    out["packed_tick_p99_ms"] = float(np.percentile(ts, 99)) * 1e3
     # the MJX follower for one env
     mx = mjx.put_model(m)
     dx = mjx.put_data(m, d)
@@ -233,6 +253,8 @@ def main():
         print(f"| single robot: C-engine terms | {s['c_terms_ms']:.3f} ms |")
         print(f"| single robot: jitted core (assembly + HQP) | {s['core_ms']:.3f} ms |")
         print(f"| single robot: deployment step (terms + core) | {s['deploy_step_ms']:.3f} ms |")
+        print(f"| single robot: packed deployment tick (terms + pack + core + decode), p50 / p99 | "
+              f"{s['packed_tick_ms']:.3f} / {s['packed_tick_p99_ms']:.3f} ms |")
         print(f"| single robot: MJX follower call | {s['mjx_follower_ms']:.3f} ms |")
     write_json(a.out, res)
 
