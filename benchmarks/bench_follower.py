@@ -156,23 +156,19 @@ def bench_single(m, spec, wbc, reps, spread=0.3):
         np.asarray(tau)
         ts.append(time.perf_counter() - t0)
     out["deploy_step_ms"] = statistics.median(ts) * 1e3
-    # what the 500 Hz loop runs (deploy.controllers): C terms packed into one buffer, the packed
-    # jitted tick with the follower state kept as its own outputs, the small output vector decoded.
-    # The row above converts every term to a device array separately, which costs more than the solve.
-    from wbcl_jax.deploy.controllers import PACK_SIZE, StatePacking, decode_output, pack_inputs, packed_tick
-    packing = StatePacking(wbc.init_state())
-    tick = jax.jit(packed_tick(wbc, packing))
-    pst = jax.device_put(packing.pack(wbc.init_state()))
-    buf = np.empty(PACK_SIZE, np.float32)
-    np_inp = jax.tree_util.tree_map(np.asarray, inp)
-    args = (np_inp.target, np_inp.kp, np_inp.kd, np_inp.contact, np_inp.friction)
+    # what the 500 Hz loop runs: the deployment controller's own follower (deploy.controllers:
+    # C terms packed into one buffer, the packed jitted tick, its output vector decoded). The row
+    # above converts every term to a device array separately, which costs more than the solve.
+    from wbcl_jax.deploy.controllers import _LiveWBC
+    live = _LiveWBC(spec, wbc.config)
+    args = tuple(np.asarray(a) for a in (inp.target, inp.kp, inp.kd, inp.contact, inp.friction))
+    pst = live.init_state()
     for _ in range(3):
-        o, *pst = tick(pack_inputs(dyn.terms_mujoco(m, d, spec), *args, buf), *pst)
+        *_, pst = live.step(dyn.terms_mujoco(m, d, spec), *args, pst)
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        o, *pst = tick(pack_inputs(dyn.terms_mujoco(m, d, spec), *args, buf), *pst)
-        decode_output(o)
+        *_, pst = live.step(dyn.terms_mujoco(m, d, spec), *args, pst)
         ts.append(time.perf_counter() - t0)
     out["packed_tick_ms"] = statistics.median(ts) * 1e3
     out["packed_tick_p99_ms"] = float(np.percentile(ts, 99)) * 1e3
