@@ -736,3 +736,31 @@ def test_warm_started_follower_batches_do_not_cycle():
         r = jax.tree_util.tree_map(np.asarray, warm(as_float32(stack(nxt)), cold(as_float32(stack(prev))).warm))
         assert np.all(np.isfinite(r.x)) and not np.any(r.status == 2)
         assert r.iterations.max() < cap and r.final_iterations.max() < cap, (seed, r.iterations.max(axis=0))
+
+
+def test_warm_start_carries_only_needed_rows():
+    # Level 0: the box x <= 1 (two rows). Level 1: x0 = 1 (met on its bound: a zero multiplier if
+    # held) and x1 = 3 (cut to 1 by its row: a positive multiplier). A warm start holding both rows
+    # jumps to the optimum, where row 0 stays held at its zero multiplier; only row 1 is passed on
+    # (carried along, a zero-multiplier row is forced tight by every following jump: at 500 Hz such
+    # rows accumulated and cost the deployment follower a capped tie-break level in 21 % of ticks,
+    # docs/hqp.md). A level stopped by its iteration bound passes on nothing (a mid-way set).
+    nx = 2
+    box = Task(jnp.zeros((0, nx)), jnp.zeros(0), jnp.eye(nx), jnp.ones(nx))
+    track = Task(jnp.eye(nx), jnp.array([1.0, 3.0]), jnp.zeros((0, nx)), jnp.zeros(0))
+    held = np.zeros((3, 4), bool)
+    held[1, :2] = True                                     # level 1 holds both box rows
+    for dt in (jnp.float64, jnp.float32):
+        tasks = [jax.tree_util.tree_map(lambda a: a.astype(dt), t) for t in (box, track)]
+        warm = HQPWarmStart((jnp.zeros(2, bool), jnp.zeros(0, bool)), (jnp.zeros(2, bool), jnp.zeros(0, bool)),
+                            jnp.asarray(held))
+        for ws in (None, warm):
+            r = HQP_JIT(solve)(tasks, warm_start=ws)
+            np.testing.assert_allclose(np.asarray(r.x), [1.0, 1.0], atol=1e-5)
+            assert int(r.status) == 0
+            w = np.asarray(r.warm.working)                 # (L + 1, L * mi), mi = 2
+            assert w[1].tolist() == [False, True, False, False], (ws is None, w[1])
+        capped = HQP_JIT(functools.partial(solve, max_iter=1))(tasks)
+        lst = np.asarray(capped.level_status)
+        assert (lst == 1).any()
+        assert not np.asarray(capped.warm.working)[np.r_[lst != 0, True]].any()

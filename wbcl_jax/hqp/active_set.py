@@ -108,6 +108,7 @@ class LevelState(NamedTuple):
     stall: jnp.ndarray
     key: jnp.ndarray        # () uint32: hash of the working set (``_set_hash``), kept incrementally
     seen: jnp.ndarray       # (CYCLE_MEMORY,) uint32: working-set hashes since x last moved (0: unused)
+    strong: jnp.ndarray     # (ns,) bool: slots whose multiplier was clearly positive at the last step
     cache: object = None    # params.reuse: ((H, EQPFactor), slots, soft) of the last factorisation, else None
 
 
@@ -121,7 +122,9 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
     a jump and kept only if it is feasible, well posed and does not increase the objective.
     ``weight`` (``params.batch_stop`` only): whether this member counts towards the batch's
     fraction (a padded sub-batch's fillers do not); None: it does.
-    Returns ``(x, slots, iterations, status)``.
+    Returns ``(x, slots, iterations, status, strong)``; ``strong`` (ns,) bool marks the slots
+    whose multiplier is clearly positive at the returned x (meaningful where status is 0): the
+    part of the working set worth carrying as a warm start (see cascade.HQPResult.warm).
     """
     dtype = x.dtype
     nx = x.shape[0]
@@ -289,20 +292,23 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         seen = jnp.where(moved, jnp.zeros_like(st.seen), st.seen)
         seen = jnp.concatenate([key[None], seen[:-1]])
         done = ~finite | (stationary & ~drop) | full | cycle
+        # Rows held with a (near-)zero multiplier are not needed at this x; carried into the next
+        # solve's jump they would be forced tight there (docs/hqp.md, "Warm start").
+        strong = occ & (lam_m > params.lam_tol * (1.0 + jnp.linalg.norm(g)))
         status = jnp.where(~finite | full, STATUS_NUMERICAL, jnp.where(cycle, STATUS_MAX_ITER, st.status))
-        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop, key, seen,
+        return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop, key, seen, strong,
                           None if F is None else (F, slots, soft))
 
     key0 = _set_hash(slots)
     seen0 = jnp.zeros(CYCLE_MEMORY, jnp.uint32).at[0].set(key0)
     st = LevelState(x, slots, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), jnp.int32),
-                    jnp.zeros((), bool), key0, seen0, cache)
+                    jnp.zeros((), bool), key0, seen0, slots >= 0, cache)
     if params.batch_axis is not None and params.batch_stop > 0.0:
         st = _batch_while(cond, body, st, params.batch_axis, params.batch_stop, weight)
     else:
         st = jax.lax.while_loop(cond, body, st)
     status = jnp.where(st.done, st.status, STATUS_MAX_ITER)
-    return st.x, st.slots, st.it, status
+    return st.x, st.slots, st.it, status, st.strong
 
 
 CYCLE_MEMORY = 8  # working sets remembered at one x: detects cycles of up to this period

@@ -64,8 +64,14 @@ class HQPResult(NamedTuple):
 
     @property
     def warm(self) -> HQPWarmStart:
-        """The warm start for the next solve of a similar stack (carry it in an env state)."""
-        return HQPWarmStart(tuple(self.active), tuple(vk > 0 for vk in self.v), self.working)
+        """The warm start for the next solve of a similar stack (carry it in an env state).
+
+        A level that stopped short of its optimum (an iteration bound or a cycle, status != 0)
+        passes on no working set: its set is a mid-way one, and a jump to it was accepted (it is
+        feasible and lowers the objective) only to be unwound a row at a time, so at 500 Hz one
+        capped tick made the next ones capped too (docs/hqp.md)."""
+        ok = jnp.concatenate([self.level_status == STATUS_OK, (self.status == STATUS_OK)[..., None]], axis=-1)
+        return HQPWarmStart(tuple(self.active), tuple(vk > 0 for vk in self.v), self.working & ok[..., None])
 
 
 # The vmap axis of the batched solver copy (``_by_batching``, ``_fast_or_full``): ``batch_stop``
@@ -330,8 +336,8 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, weight=None, *, params, rank_t
         if warm is not None:
             rows = wrk & hmask
             lw = (jnp.nonzero(rows, size=ns, fill_value=-1)[0].astype(jnp.int32), wvk & imk)
-        x, slots, it, st = solve_level(x, N, G, h, hmask, slots, Ak, bk, Dk, fk, params, lw, weight)
-        ws = _slot_mask(slots, L * mi)
+        x, slots, it, st, strong = solve_level(x, N, G, h, hmask, slots, Ak, bk, Dk, fk, params, lw, weight)
+        ws = _slot_mask(jnp.where(strong, slots, -1), L * mi)
         # Freeze: this level's rows become hard, relaxed by their optimal slacks.
         vk = jnp.maximum(Dk @ x - fk, 0.0)
         hk = (fk + vk) / jnp.where(dnk > 0, dnk, 1.0)
@@ -377,7 +383,7 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, weight=None, *, params, rank_t
         I = jnp.eye(nx, dtype=dtype)
         zD = jnp.zeros((1, nx), dtype)
         p_final = params._replace(reg=0.0)                 # the identity objective is already strictly convex
-        x, slots, final_it, final_st = solve_level(x, N, G, h, hmask, slots, I, jnp.zeros(nx, dtype),
+        x, slots, final_it, final_st, _ = solve_level(x, N, G, h, hmask, slots, I, jnp.zeros(nx, dtype),
                                                    zD, jnp.zeros(1, dtype), p_final, lw, weight)
 
     working = jnp.concatenate([working, _slot_mask(slots, L * mi)[None]])
