@@ -123,6 +123,11 @@ def test_config_validation_errors(robot, tmp_path):
         with pytest.raises(ValueError, match="batch_stop"):
             config_from_dict({"batch_stop": bad})
     assert config_from_dict({"batch_stop": 0.05}).batch_stop == 0.05
+    for bad in (0, -3, 2.5, True, "6"):
+        with pytest.raises(ValueError, match="iter_budget"):
+            config_from_dict({"iter_budget": bad})
+    assert config_from_dict({"iter_budget": 6.0}).iter_budget == 6
+    assert config_from_dict({"iter_budget": None}).iter_budget is None
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"friction": 0.3}))
     with pytest.raises(ValueError, match="'friction'"):

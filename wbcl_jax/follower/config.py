@@ -101,6 +101,11 @@ class FollowerConfig:
     # max_iter 12: 42.9 batch-max iterations a solve over the levels, 30.4 with 0.05; docs/hqp.md).
     # 0: every env runs to convergence or max_iter. Single solves (deployment) ignore it.
     batch_stop: float = 0.0
+    # At most this many active-set iterations a solve, over all levels in priority order (each
+    # still at most max_iter): bounds a real-time tick's cost. The levels reached with the budget
+    # spent keep their jump (status 1); the levels above, the hard limits first, are solved as
+    # without it. None: no budget (docs/deploy.md, "An iteration budget a tick").
+    iter_budget: int | None = None
     # Joint impedance around the solve's own predicted motion while its torque is held between
     # solves (the env's physics substeps): tau_k = tau + hold_kp (q_pred - q) + hold_kd (qd_pred - qd),
     # q_pred/qd_pred integrated from the solve's state and joint accelerations, clipped to the torque
@@ -179,6 +184,9 @@ def _validate(c: FollowerConfig, spec: RobotSpec | None):
         _err("soil", f"unknown soil preset {c.soil!r}; known: {sorted(SOILS)}")
     if c.max_iter is not None and c.max_iter < 1:
         _err("max_iter", f"must be >= 1, got {c.max_iter}")
+    if c.iter_budget is not None and (isinstance(c.iter_budget, bool) or not isinstance(c.iter_budget, int)
+                                      or c.iter_budget < 1):
+        _err("iter_budget", f"must be an integer >= 1 or null, got {c.iter_budget!r}")
     if not isinstance(c.fast_iters, int) or isinstance(c.fast_iters, bool) or c.fast_iters < 0:
         _err("fast_iters", f"must be an integer >= 0, got {c.fast_iters!r}")
     if c.block_rank is not None and not isinstance(c.block_rank, bool):
@@ -227,7 +235,7 @@ def velocity_limits(c: FollowerConfig, spec: RobotSpec) -> np.ndarray:
     return np.full(18, c.velocity_limit) if c.velocity_limit is not None else np.array(spec.velocity_limit, float)
 
 
-INT_FIELDS = ("horizon_periods", "max_iter", "fast_iters")
+INT_FIELDS = ("horizon_periods", "max_iter", "fast_iters", "iter_budget")
 
 
 def config_from_dict(d: Mapping[str, Any], base: FollowerConfig = TRAINING_CONFIG,

@@ -112,7 +112,7 @@ class LevelState(NamedTuple):
     cache: object = None    # params.reuse: ((H, EQPFactor), slots, soft) of the last factorisation, else None
 
 
-def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=None, weight=None):
+def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=None, weight=None, budget=None):
     """Solve one level from the feasible point ``x``.
 
     ``N``: projector onto null(E) of the held equalities. ``G`` (m, nx) unit-norm hard rows,
@@ -121,7 +121,9 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
     ``warm``: optional ``(slots0, soft0)``: a guessed working set and hinge pattern, tried once as
     a jump and kept only if it is feasible, well posed and does not increase the objective.
     ``weight`` (``params.batch_stop`` only): whether this member counts towards the batch's
-    fraction (a padded sub-batch's fillers do not); None: it does.
+    fraction (a padded sub-batch's fillers do not); None: it does. ``budget`` (a traced int or
+    None): at most this many iterations besides ``params.max_iter`` (the solve's iteration budget
+    left to this level; status 1 when it ends the level, as at the bound).
     Returns ``(x, slots, iterations, status, strong)``; ``strong`` (ns,) bool marks the slots
     whose multiplier is clearly positive at the returned x (meaningful where status is 0): the
     part of the working set worth carrying as a warm start (see cascade.HQPResult.warm).
@@ -232,7 +234,8 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
                 phi0 = jnp.where(ok, _objective(A, b, D, f, x), phi0)
 
     def cond(st):
-        return (~st.done) & (st.it < params.max_iter)
+        go = (~st.done) & (st.it < params.max_iter)
+        return go if budget is None else go & (st.it < budget)
 
     def body(st):
         x, slots = st.x, st.slots

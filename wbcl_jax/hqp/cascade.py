@@ -128,7 +128,8 @@ def _warm_masks(warm_start, tasks, mi):
 def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = None,
           tol: Optional[float] = None, reg: Optional[float] = None, rank_tol: Optional[float] = None,
           min_norm: bool = True, fast_path: bool = False, compact=0.25,
-          fast_iters: int = 0, block_rank: Optional[bool] = None, batch_stop: float = 0.0) -> HQPResult:
+          fast_iters: int = 0, block_rank: Optional[bool] = None, batch_stop: float = 0.0,
+          iter_budget: Optional[int] = None) -> HQPResult:
     """Solve the hierarchy ``tasks`` (highest priority first). Pure; shapes fixed at trace time;
     works under ``jit``/``vmap``; the dtype follows the inputs.
 
@@ -152,7 +153,11 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     (instead of when the slowest member is done); the members cut off keep their current
     iterate, feasible for the hard rows, with status 1 as at ``max_iter``. 0 (default): exact;
     unbatched solves ignore it. A cost knob for training batches, where a level's time on the
-    GPU is its slowest member's iteration count (docs/hqp.md).
+    GPU is its slowest member's iteration count (docs/hqp.md). ``iter_budget``: at most this many
+    active-set iterations in the whole solve (all levels and the minimum-norm level, in priority
+    order; each level still at most ``max_iter``): a bound on a real-time tick. A level reached
+    with the budget spent keeps its jump (or its start) and reports status 1; levels above it are
+    solved as without the budget, so the hard rows still hold. None: no budget.
     """
     tasks = list(tasks)
     if not tasks:
@@ -193,10 +198,15 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     if not 0.0 <= batch_stop < 1.0:
         raise ValueError(f"batch_stop must be in [0, 1), got {batch_stop}")
     params_b = params._replace(batch_axis=BATCH_AXIS, batch_stop=batch_stop) if batch_stop > 0 else params
+    if iter_budget is not None and (isinstance(iter_budget, bool) or int(iter_budget) != iter_budget
+                                    or iter_budget < 1):
+        raise ValueError(f"iter_budget must be an integer >= 1 or None, got {iter_budget!r}")
+    budget = None if iter_budget is None else int(iter_budget)
     core_b = functools.partial(_solve_padded, params=params_b, rank_tol=rank_tol, min_norm=min_norm,
-                               has_warm=warm is not None, block_rank=block_rank)
+                               has_warm=warm is not None, block_rank=block_rank, budget=budget)
     core_u = functools.partial(_solve_padded, params=params._replace(reuse=True), rank_tol=rank_tol,
-                               min_norm=min_norm, has_warm=warm is not None, block_rank=block_rank)
+                               min_norm=min_norm, has_warm=warm is not None, block_rank=block_rank,
+                               budget=budget)
     args = (A, b, em, D, f, im, wa, wv, wr)
     if fast_path and min_norm:
         solver = _fast_or_full(core_u, core_b, rank_tol, tuple(t.neq for t in tasks), compact,
@@ -317,10 +327,11 @@ def _fast_or_full(core_u, core_b, rank_tol, neqs, compact, params=None, fast_ite
 
 
 def _solve_padded(A, b, em, D, f, im, wa, wv, wr, weight=None, *, params, rank_tol, min_norm, has_warm,
-                  block_rank=False):
+                  block_rank=False, budget=None):
     """The active-set cascade on the padded stack; returns
     ``(x, iterations, final_iterations, status, level_status, rank, working)``. ``weight``: see
-    ``active_set.solve_level`` (batched copies with ``batch_stop`` only)."""
+    ``active_set.solve_level`` (batched copies with ``batch_stop`` only). ``budget``: the solve's
+    iteration budget (None: none), spent level by level in priority order."""
     L, mi, nx = D.shape
     dtype = A.dtype
     dn = jnp.linalg.norm(D, axis=-1)                       # (L, mi)
@@ -329,14 +340,15 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, weight=None, *, params, rank_t
     warm = (wa, wv, wr) if has_warm else None
     ns = nx                                                # at most nx independent active rows
     def level(carry, xs):
-        x, Q, rank, h, hmask, slots, = carry
+        x, Q, rank, h, hmask, slots, left = carry
         k, Ak, bk, emk, Dk, fk, imk, hok, dnk, wrk, wvk = xs
         N = jnp.eye(nx, dtype=dtype) - Q @ Q.T
         lw = None
         if warm is not None:
             rows = wrk & hmask
             lw = (jnp.nonzero(rows, size=ns, fill_value=-1)[0].astype(jnp.int32), wvk & imk)
-        x, slots, it, st, strong = solve_level(x, N, G, h, hmask, slots, Ak, bk, Dk, fk, params, lw, weight)
+        x, slots, it, st, strong = solve_level(x, N, G, h, hmask, slots, Ak, bk, Dk, fk, params, lw, weight,
+                                               None if budget is None else left)
         ws = _slot_mask(jnp.where(strong, slots, -1), L * mi)
         # Freeze: this level's rows become hard, relaxed by their optimal slacks.
         vk = jnp.maximum(Dk @ x - fk, 0.0)
@@ -358,19 +370,19 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, weight=None, *, params, rank_t
         # Without new equality rows the slots stay independent: the check is skipped.
         keep = _independent_slots(Q, rank, G, slots, rank_tol, rank > rank_before)
         slots = jnp.where(keep, slots, -1)
-        return (x, Q, rank, h, hmask, slots), (it, st, ws)
+        return (x, Q, rank, h, hmask, slots, left - it), (it, st, ws)
 
     x0 = jnp.zeros(nx, dtype)
     # Block update: Q gets nx + me columns, so a level's block of me new columns always fits.
     Q0 = jnp.zeros((nx, nx + (A.shape[1] if block_rank else 0)), dtype)
     carry = (x0, Q0, jnp.zeros((), jnp.int32), jnp.zeros(L * mi, dtype),
-             jnp.zeros(L * mi, bool), jnp.full((ns,), -1, jnp.int32))
+             jnp.zeros(L * mi, bool), jnp.full((ns,), -1, jnp.int32), jnp.asarray(budget or 0, jnp.int32))
     if warm is not None:
         _, wv_s, wr_s = warm
     else:
         wv_s, wr_s = jnp.zeros((L, mi), bool), jnp.zeros((L + 1, L * mi), bool)
     xs = (jnp.arange(L, dtype=jnp.int32), A, b, em, D, f, im, hard_ok, dn, wr_s[:L], wv_s)
-    (x, Q, rank, h, hmask, slots), (iters, lstat, working) = jax.lax.scan(level, carry, xs)
+    (x, Q, rank, h, hmask, slots, left), (iters, lstat, working) = jax.lax.scan(level, carry, xs)
 
     final_it = jnp.zeros((), jnp.int32)
     final_st = jnp.zeros((), jnp.int32)
@@ -384,7 +396,8 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, weight=None, *, params, rank_t
         zD = jnp.zeros((1, nx), dtype)
         p_final = params._replace(reg=0.0)                 # the identity objective is already strictly convex
         x, slots, final_it, final_st, _ = solve_level(x, N, G, h, hmask, slots, I, jnp.zeros(nx, dtype),
-                                                   zD, jnp.zeros(1, dtype), p_final, lw, weight)
+                                                   zD, jnp.zeros(1, dtype), p_final, lw, weight,
+                                                   None if budget is None else left)
 
     working = jnp.concatenate([working, _slot_mask(slots, L * mi)[None]])
     status = jnp.maximum(jnp.max(lstat), final_st).astype(jnp.int32)
