@@ -103,8 +103,8 @@ class FollowerConfig:
     batch_stop: float = 0.0
     # At most this many active-set iterations a solve, over all levels in priority order (each
     # still at most max_iter): bounds a real-time tick's cost. The levels reached with the budget
-    # spent keep their jump (status 1); the levels above, the hard limits first, are solved as
-    # without it. None: no budget (docs/deploy.md, "An iteration budget a tick").
+    # spent are skipped (status 1); the levels above, the hard limits first, are solved as without
+    # it. None: no budget (docs/deploy.md, "An iteration budget a tick").
     iter_budget: int | None = None
     # Joint impedance around the solve's own predicted motion while its torque is held between
     # solves (the env's physics substeps): tau_k = tau + hold_kp (q_pred - q) + hold_kd (qd_pred - qd),

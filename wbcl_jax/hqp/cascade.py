@@ -11,7 +11,7 @@ from typing import NamedTuple, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 
-from .active_set import STATUS_OK, LevelParams, solve_level
+from .active_set import STATUS_MAX_ITER, STATUS_OK, LevelParams, solve_level
 from .fast import equality_cascade, guessed_cascade
 from .linalg import append_rows, append_rows_block, broadcast_unbatched
 from .task import Task
@@ -156,8 +156,9 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     GPU is its slowest member's iteration count (docs/hqp.md). ``iter_budget``: at most this many
     active-set iterations in the whole solve (all levels and the minimum-norm level, in priority
     order; each level still at most ``max_iter``): a bound on a real-time tick. A level reached
-    with the budget spent keeps its jump (or its start) and reports status 1; levels above it are
-    solved as without the budget, so the hard rows still hold. None: no budget.
+    with the budget spent is skipped (x unchanged, status 1); a level that spends it mid-way keeps
+    its current iterate (status 1); the levels above are solved as without the budget, so the hard
+    rows still hold. None: no budget.
     """
     tasks = list(tasks)
     if not tasks:
@@ -340,6 +341,14 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, weight=None, *, params, rank_t
     warm = (wa, wv, wr) if has_warm else None
     ns = nx                                                # at most nx independent active rows
     def level(carry, xs):
+        if budget is None:
+            return run_level(carry, xs)
+        # Budget spent: the level is skipped whole (x unchanged, status 1); its jump, Gram-Schmidt
+        # and checks are most of a level's cost on the CPU, where cond runs one branch.
+        skipped = (jnp.zeros((), jnp.int32), jnp.asarray(STATUS_MAX_ITER, jnp.int32), jnp.zeros(L * mi, bool))
+        return jax.lax.cond(carry[-1] > 0, run_level, lambda c, _: (c, skipped), carry, xs)
+
+    def run_level(carry, xs):
         x, Q, rank, h, hmask, slots, left = carry
         k, Ak, bk, emk, Dk, fk, imk, hok, dnk, wrk, wvk = xs
         N = jnp.eye(nx, dtype=dtype) - Q @ Q.T
@@ -395,9 +404,16 @@ def _solve_padded(A, b, em, D, f, im, wa, wv, wr, weight=None, *, params, rank_t
         I = jnp.eye(nx, dtype=dtype)
         zD = jnp.zeros((1, nx), dtype)
         p_final = params._replace(reg=0.0)                 # the identity objective is already strictly convex
-        x, slots, final_it, final_st, _ = solve_level(x, N, G, h, hmask, slots, I, jnp.zeros(nx, dtype),
-                                                   zD, jnp.zeros(1, dtype), p_final, lw, weight,
-                                                   None if budget is None else left)
+        def final(x, slots):
+            return solve_level(x, N, G, h, hmask, slots, I, jnp.zeros(nx, dtype), zD, jnp.zeros(1, dtype),
+                               p_final, lw, weight, None if budget is None else left)[:4]
+
+        if budget is None:
+            x, slots, final_it, final_st = final(x, slots)
+        else:
+            x, slots, final_it, final_st = jax.lax.cond(
+                left > 0, final, lambda x, slots: (x, slots, jnp.zeros((), jnp.int32),
+                                                   jnp.asarray(STATUS_MAX_ITER, jnp.int32)), x, slots)
 
     working = jnp.concatenate([working, _slot_mask(slots, L * mi)[None]])
     status = jnp.maximum(jnp.max(lstat), final_st).astype(jnp.int32)
