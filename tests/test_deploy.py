@@ -471,6 +471,8 @@ def test_example_configs_load(spec):
     assert rng["RF_KFE"] == (0.3, 1.8) and rng["LB_KFE"] == (0.2, 2.2) and len(rng) == 6
     fc = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / "stiff_tracking.toml", spec=spec).follower_config
     assert (fc.kp, fc.kd, fc.torque_cap, fc.stack) == (2000.0, 90.0, 20.0, dcfg.DeployConfig().follower_config.stack)
+    fb = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / "stiff_tracking_budget.toml", spec=spec).follower_config
+    assert (fb.kp, fb.kd, fb.torque_cap, fb.iter_budget) == (2000.0, 90.0, 20.0, 5) and fc.iter_budget is None
     assert c.follower_config.soil == "dry_sand" and c.noise.gyro == 0.01
 
 
