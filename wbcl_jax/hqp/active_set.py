@@ -257,7 +257,8 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         floor = rounding(x, phi)
         stationary = (dec <= params.tol ** 2 * phi + u * floor) | st.stall
         lam_m = jnp.where(occ, lam, jnp.inf)
-        neg = lam_m < -params.lam_tol * (1.0 + jnp.linalg.norm(g))
+        lam_thr = params.lam_tol * (1.0 + jnp.linalg.norm(g))
+        neg = lam_m < -lam_thr
         j_drop = jnp.argmin(lam_m)
         drop = stationary & neg[j_drop]
 
@@ -297,7 +298,7 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         done = ~finite | (stationary & ~drop) | full | cycle
         # Rows held with a (near-)zero multiplier are not needed at this x; carried into the next
         # solve's jump they would be forced tight there (docs/hqp.md, "Warm start").
-        strong = occ & (lam_m > params.lam_tol * (1.0 + jnp.linalg.norm(g)))
+        strong = occ & (lam_m > lam_thr)
         status = jnp.where(~finite | full, STATUS_NUMERICAL, jnp.where(cycle, STATUS_MAX_ITER, st.status))
         return LevelState(x_new, slots_new, st.it + 1, done, status, stall & ~drop, key, seen, strong,
                           None if F is None else (F, slots, soft))
