@@ -21,7 +21,8 @@ class HQPWarmStart(NamedTuple):
     """What a previous solve learnt, per level (shapes of that level's inequality rows):
     ``active``: rows in the final working set; ``violated``: rows with a positive slack;
     ``working`` (optional, (L + 1, L * mi) bool, mi = the largest level's inequality count):
-    the working set of hard rows at the end of each level and of the minimum-norm level.
+    the hard rows each level ended holding with a clearly positive multiplier (none for a level
+    stopped early; ``HQPResult.warm``), and the minimum-norm level's final working set.
 
     ``working`` is what makes a warm start pay: the final working set loses every row that a
     lower level's equalities imply (a full-rank stack ends with none), while the per-level sets
@@ -60,7 +61,9 @@ class HQPResult(NamedTuple):
     status: jnp.ndarray
     level_status: jnp.ndarray
     rank: jnp.ndarray
-    working: jnp.ndarray  # (L + 1, L * mi) bool: working set at the end of each level (see HQPWarmStart)
+    # (L + 1, L * mi) bool: per level, the rows it ended holding with a clearly positive multiplier;
+    # the last row, the minimum-norm level's whole final working set (``active``; see HQPWarmStart)
+    working: jnp.ndarray
 
     @property
     def warm(self) -> HQPWarmStart:
