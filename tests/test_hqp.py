@@ -773,6 +773,7 @@ def test_iteration_budget_bounds_the_solve_in_priority_order(padded, results_f64
     B, n = 12, 40
     probs = padded["small"][:n]
     ref = jax.tree_util.tree_map(lambda a: a[:n], results_f64["small"])
+    ref_total = ref.iterations.sum(1) + ref.final_iterations
 
     def one(A, b, D, f, em, im):
         tasks = [Task(A[k], b[k], D[k], f[k], em[k], im[k]) for k in range(A.shape[0])]
@@ -782,11 +783,9 @@ def test_iteration_budget_bounds_the_solve_in_priority_order(padded, results_f64
         args = [np.stack([p[j] for p in probs]) for j in range(6)]
         r = jax.tree_util.tree_map(np.asarray, HQP_JIT(jax.vmap(one))(*args))
         # Unbatched (the deployment tick's build, with factorisation reuse).
-        ref_total = ref.iterations.sum(1) + ref.final_iterations
         i_in, i_cut = int(np.argmax(ref_total <= B)), int(np.argmax(ref_total > B))
         u_in, u_cut = (jax.tree_util.tree_map(np.asarray, HQP_JIT(one)(*[a[i] for a in args])) for i in (i_in, i_cut))
     total = r.iterations.sum(1) + r.final_iterations
-    ref_total = ref.iterations.sum(1) + ref.final_iterations
     assert total.max() <= B
     assert (ref_total > B).any() and (ref_total <= B).any()      # both cases are exercised
     within = ref_total <= B
@@ -800,8 +799,8 @@ def test_iteration_budget_bounds_the_solve_in_priority_order(padded, results_f64
         for k in range(r.iterations.shape[1]):
             if ref.iterations[i, k] >= left:
                 break
-            for arr in (r.w[k], r.v[k]):
-                np.testing.assert_allclose(arr[i], (ref.w[k] if arr is r.w[k] else ref.v[k])[i], atol=1e-8)
+            for got, want in ((r.w[k], ref.w[k]), (r.v[k], ref.v[k])):
+                np.testing.assert_allclose(got[i], want[i], atol=1e-8)
             left -= ref.iterations[i, k]
     np.testing.assert_allclose(u_in.x, ref.x[i_in], atol=1e-8)
     assert u_cut.iterations.sum() + u_cut.final_iterations <= B and int(u_cut.status) == 1

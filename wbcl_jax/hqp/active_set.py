@@ -122,8 +122,8 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
     a jump and kept only if it is feasible, well posed and does not increase the objective.
     ``weight`` (``params.batch_stop`` only): whether this member counts towards the batch's
     fraction (a padded sub-batch's fillers do not); None: it does. ``budget`` (a traced int or
-    None): at most this many iterations besides ``params.max_iter`` (the solve's iteration budget
-    left to this level; status 1 when it ends the level, as at the bound).
+    None): the solve's iteration budget left to this level, a bound on top of ``params.max_iter``
+    (status 1 when it ends the level, as at that bound).
     Returns ``(x, slots, iterations, status, strong)``; ``strong`` (ns,) bool marks the slots
     whose multiplier is clearly positive at the returned x (meaningful where status is 0): the
     part of the working set worth carrying as a warm start (see cascade.HQPResult.warm).
