@@ -76,7 +76,7 @@ def _line_search(a0, c0, s, q, t_max):
     def dphi(t):
         return a0 + t * c0 + jnp.sum(q * (jnp.maximum(s + t * q, 0.0) - s0))
 
-    d_at = a0 + bp_f * c0 + jnp.sum(q[None, :] * (jnp.maximum(s[None, :] + bp_f[:, None] * q[None, :], 0.0) - s0[None, :]), axis=1)
+    d_at = a0 + bp_f * c0 + (jnp.maximum(s[None, :] + bp_f[:, None] * q[None, :], 0.0) - s0[None, :]) @ q
     t_lo = jnp.max(jnp.where(fin & (d_at <= 0), bp, 0.0), initial=0.0)
     t_hi = jnp.minimum(jnp.min(jnp.where(fin & (d_at > 0), bp, inf), initial=inf), t_max)
     # No breakpoint lies strictly inside (t_lo, t_hi): the hinge pattern there is read at any
@@ -163,11 +163,14 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
     def weights(slots, soft):
         return (slots >= 0).astype(dtype), jnp.concatenate([ones_e, soft.astype(dtype)])
 
-    def factor(slots, soft, occ_wts=None):
+    def hessian(wts):
+        return (M * wts[:, None]).T @ M + eps * eye
+
+    def factor(slots, soft, occ_wts=None, H=None):
         # Everything of a Newton step that depends only on the working set and the hinge pattern.
         occ, wts = weights(slots, soft) if occ_wts is None else occ_wts
         C = G[jnp.maximum(slots, 0)]
-        H = (M * wts[:, None]).T @ M + eps * eye
+        H = hessian(wts) if H is None else H
         return H, eqp_factor(H, N, C, occ)
 
     def newton(x, slots, soft, zx=None, F=None):
@@ -179,10 +182,18 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         return (g, H) + eqp_solve(fac, H, g, occ, dh, eps)
 
     def cached_factor(cache, slots, soft):
-        # (unbatched only) the cached factor if its key is this (slots, soft), else a new one.
+        # (unbatched only) the cached factor if its key is this (slots, soft), else a new one;
+        # its Hessian is kept where only the working set changed (the common step: one row
+        # added or dropped), since H depends on the hinge pattern alone.
         F, k_slots, k_soft = cache
-        same = jnp.all(k_slots == slots) & jnp.all(k_soft == soft)
-        return jax.lax.cond(same, lambda: F, lambda: factor(slots, soft))
+        same_soft = jnp.all(k_soft == soft) & jnp.all(k_slots >= -1)  # not the empty cache's key
+        same = jnp.all(k_slots == slots) & same_soft
+
+        def refactor():
+            H = jax.lax.cond(same_soft, lambda: F[0], lambda: hessian(weights(slots, soft)[1]))
+            return factor(slots, soft, H=H)
+
+        return jax.lax.cond(same, lambda: F, refactor)
 
     def empty_cache():
         # A key no working set matches (slots are >= -1): the first lookup factorises.
