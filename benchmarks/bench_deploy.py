@@ -4,6 +4,9 @@
     python benchmarks/bench_deploy.py --checkpoint runs/flat --seconds 5 --out bench_deploy.json
     python benchmarks/bench_deploy.py --threads default     # XLA's own thread pool instead of one thread
     python benchmarks/bench_deploy.py --cpu 1               # the whole process pinned to core 1
+    python benchmarks/bench_deploy.py --checkpoint checkpoints/flat_pd --cpu 1 --command 0.8 0 0 --seconds 3 \
+        --realtime-seconds 1 --follower-set kp=2000 --follower-set kd=90 --follower-set torque_cap=20 \
+        --sweep 'iter_budget=[5, null, 8]'               # one WBC follower field swept (null: the default)
 
 Rows (wall time per call, closed loop on the MuJoCo plant, flat ground, standing/stepping in place):
   * "C-engine terms": dynamics.terms_mujoco on the controller's internal model (mj_fwdPosition,
@@ -19,7 +22,12 @@ Rows (wall time per call, closed loop on the MuJoCo plant, flat ground, standing
   * ``--stand-time S``: each episode starts after S s of a PD stand (the robot standing on loaded
     feet) instead of at the env's spawn 5 mm above the ground;
   * real time: the same loop paced to wall time (run_episode(realtime=True)), overrunning ticks
-    counted, and the rate it achieved.
+    counted, and the rate it achieved;
+  * the walk: mean forward speed over the second half, lowest trunk height, largest |tau|, fell,
+    share of ticks at solver status 1, active-set iterations a tick;
+  * ``--sweep KEY=[v, ...]``: only the WBC follower, once per value of one FollowerConfig field (on
+    top of ``--follower-set``; ``null`` leaves the field at its default): tick percentiles, the walk
+    and the real-time rate per value, one row each (docs/deploy.md, "An iteration budget a tick").
 """
 
 from __future__ import annotations
@@ -85,6 +93,38 @@ def row(name, x, budget_ms=2.0):
             "over 2 ms": f"{100 * float(np.mean(np.asarray(x) * 1e3 > budget_ms)):.1f} %"}
 
 
+def walk_summary(log) -> dict:
+    """What the robot did in a measured WBC episode, beside what the follower cost."""
+    ft = np.asarray(log.info["follower_time"]) * 1e3
+    n = len(log.base_lin_vel_body)
+    return {"vx_second_half": float(log.base_lin_vel_body[n // 2:, 0].mean()),
+            "trunk_z_min": float(log.base_pos[:, 2].min()), "tau_abs_max": float(np.abs(log.tau).max()),
+            "fell": bool(log.fell), "status1_share": float(np.mean(np.asarray(log.info["follower_status"]) == 1)),
+            "iterations_mean": float(np.mean(log.info["follower_iterations"])),
+            "over_2ms_share": float(np.mean(ft > 2.0))}
+
+
+def sweep(policy, cmd, plant, a, base, key, values) -> list:
+    """The WBC follower once per value of ``key``: tick percentiles, the walk, real time."""
+    out = []
+    for v in values:
+        ov = dict(base or {})
+        if v is not None:
+            ov[key] = v
+        ctrl = PolicyController(policy, "wbc", overrides=ov or None)
+        run_episode(ctrl, "flat", cmd, 0.02, plant=plant)  # compile
+        log = run_episode(ctrl, "flat", cmd, a.seconds, plant=plant)
+        s = _stats(log.info["follower_time"])
+        t0 = time.perf_counter()
+        rt = run_episode(ctrl, "flat", cmd, a.realtime_seconds, realtime=True, plant=plant)
+        wall = time.perf_counter() - t0
+        out.append({key: v, "p50 ms": s["p50_ms"], "p99 ms": s["p99_ms"], "max ms": s["max_ms"],
+                    **walk_summary(log), "realtime Hz": len(rt) / wall, "realtime overruns": rt.overruns})
+        print(" ".join(f"{k} {x:.3f}" if isinstance(x, float) else f"{k} {x}" for k, x in out[-1].items()),
+              flush=True)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", help="a trained policy (default: untrained cpu_small networks)")
@@ -99,6 +139,9 @@ def main(argv=None):
     ap.add_argument("--out", help="write the results as JSON")
     ap.add_argument("--follower-set", action="append", default=[], metavar="KEY=VALUE",
                     help="a deployment FollowerConfig override (VALUE as JSON), e.g. fast_iters=3; repeatable")
+    ap.add_argument("--sweep", metavar="KEY=[V, ...]",
+                    help="WBC only: repeat the measured and real-time episodes for each value (JSON list) of one "
+                         "FollowerConfig field")
     a = ap.parse_args(argv)
 
     policy = make_policy(a.checkpoint)
@@ -112,6 +155,15 @@ def main(argv=None):
     t0 = time.perf_counter()
     overrides = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.follower_set)} or None
     res["follower_overrides"] = overrides
+    if a.sweep:
+        key, values = a.sweep.split("=", 1)
+        values = json.loads(values)
+        if not isinstance(values, list):
+            ap.error(f"--sweep: the values must be a JSON list, got {values!r}")
+        res["sweep"] = sweep(policy, cmd, plant, a, overrides, key, values)
+        print(markdown_table(res["sweep"], list(res["sweep"][0])))
+        write_json(a.out, res)
+        return
     wbc = PolicyController(policy, "wbc", overrides=overrides)
     log_w = run_episode(wbc, "flat", cmd, 0.02, plant=plant)  # warm-up: compiles (in reset) and a few ticks
     res["wbc_compile_and_warmup_s"] = time.perf_counter() - t0
@@ -138,6 +190,7 @@ def main(argv=None):
                                                                                       return_counts=True))},
                          "iterations_mean": float(np.mean(iw["follower_iterations"])),
                          "fallbacks": int(np.sum(iw["follower_fallback"])), "fell": bool(log_w.fell)}
+    res["walk"] = walk_summary(log_w)
 
     rt = []
     for name, ctrl in (("WBC", wbc), ("PD", pd)):
