@@ -110,15 +110,14 @@ def terms_mujoco(m: mujoco.MjModel, d: mujoco.MjData, spec: RobotSpec,
     mujoco.mj_fullM(m, d, M)
     h = d.qfrc_bias - d.qfrc_passive
     J = np.zeros((3 * spec.n_feet, nv))
-    Jdqd = np.zeros(3 * spec.n_feet)
-    pts = np.zeros((spec.n_feet, 3))
-    jdot = np.zeros((3, nv))
-    for i, (s, b) in enumerate(zip(spec.foot_site_ids, spec.foot_body_ids)):
-        p = d.site_xpos[s] - np.array([0.0, 0.0, r])
-        pts[i] = p
-        mujoco.mj_jac(m, d, J[3 * i:3 * i + 3], None, p, int(b))
-        mujoco.mj_jacDot(m, d, jdot, None, p, int(b))
-        Jdqd[3 * i:3 * i + 3] = jdot @ d.qvel
+    Jd = np.zeros((3 * spec.n_feet, nv))
+    # All foot points at once, one product for Jdot qdot: this runs every 500 Hz tick, and each
+    # numpy call on 3-vectors costs about what a MuJoCo call does (~1 us).
+    pts = d.site_xpos[list(spec.foot_site_ids)] - np.array([0.0, 0.0, r])
+    for i, b in enumerate(spec.foot_body_ids):
+        mujoco.mj_jac(m, d, J[3 * i:3 * i + 3], None, pts[i], int(b))
+        mujoco.mj_jacDot(m, d, Jd[3 * i:3 * i + 3], None, pts[i], int(b))
+    Jdqd = Jd @ d.qvel
     return DynamicsTerms(
         M=M, h=np.array(h), J=J, Jdqd=Jdqd, foot_pos=pts,
         q=np.array(d.qpos[spec.qpos_adr]), qd=np.array(d.qvel[spec.dof_adr]),
