@@ -190,8 +190,9 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         same = jnp.all(k_slots == slots) & same_soft
 
         def refactor():
-            H = jax.lax.cond(same_soft, lambda: F[0], lambda: hessian(weights(slots, soft)[1]))
-            return factor(slots, soft, H=H)
+            ow = weights(slots, soft)
+            H = jax.lax.cond(same_soft, lambda: F[0], lambda: hessian(ow[1]))
+            return factor(slots, soft, ow, H=H)
 
         return jax.lax.cond(same, lambda: F, refactor)
 
