@@ -324,3 +324,16 @@ def test_cli_trains_checkpoints_and_resumes(trainer, tmp_path, capsys):
                      "--no-progress"]) == 0
     status = json.loads((out / "status.json").read_text())
     assert status["iteration"] == 3 and status["resumed_from"].endswith("step_00000002")
+    assert status["env_steps"] == 3 * 16
+    # --init-from counts env steps on from the source's own count (a run continued with another batch
+    # size must not report iterations x the new batch): give the source a count no batch size makes.
+    src = checkpoint.latest(out / "checkpoints")
+    meta = json.loads((src / "meta.json").read_text())
+    (src / "meta.json").write_text(json.dumps(dict(meta, env_steps=1_000_003)))
+    out2 = tmp_path / "continued"
+    assert cli.main(["--config", str(cfg_file), "--out", str(out2), "--iterations", "4", "--init-from", str(src),
+                     "--no-progress"]) == 0
+    status = json.loads((out2 / "status.json").read_text())
+    assert status["iteration"] == 4 and status["env_steps"] == 1_000_003 + 16
+    assert checkpoint.read_meta(checkpoint.latest(out2 / "checkpoints"))["env_steps"] == 1_000_003 + 16
+    assert json.loads((out2 / "metrics.jsonl").read_text().splitlines()[-1])["env_steps"] == 1_000_003 + 16

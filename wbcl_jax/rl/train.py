@@ -437,6 +437,14 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
     logger.text("schedule", json.dumps(meta_base["schedule"], indent=1))
     logger.text("config", json.dumps(cfg.to_dict(), indent=1, default=str))
     t0 = time.time()
+    # Env steps are counted from the loaded checkpoint's own count: a run continued with another batch
+    # size (e.g. a GPU run fine-tuned on a CPU) must not report iterations x today's batch.
+    it0 = it
+    steps0 = int(meta.get("env_steps", it0 * cfg.steps_per_iteration)) if last is not None else 0
+
+    def env_steps(i):
+        return steps0 + (i - it0) * cfg.steps_per_iteration
+
     step = trainer.compiled_step(state)
     compile_s = time.time() - t0
     logger.message(f"compiled the training step in {compile_s:.1f} s "
@@ -445,7 +453,7 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
 
     def save(i):
         return checkpoint.save(ckpt_dir, state, i, keep=cfg.keep_checkpoints,
-                               meta={**meta_base, "env_steps": i * cfg.steps_per_iteration})
+                               meta={**meta_base, "env_steps": env_steps(i)})
 
     chunk_stopped = False
     saved_at = it
@@ -461,7 +469,7 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
             m["perf/env_steps_per_s"] = cfg.steps_per_iteration / dt
             m["perf/iteration_s"] = dt
             if it % cfg.log_every == 0 or it == total:
-                logger.log(it, it * cfg.steps_per_iteration, m)
+                logger.log(it, env_steps(it), m)
             logger.advance()
             if not all(np.isfinite(v) for k, v in m.items() if k.startswith("loss/")):
                 bad = sorted(k for k, v in m.items() if k.startswith("loss/") and not np.isfinite(v))
@@ -479,14 +487,12 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
     learner_path = None
     if learner_out is not None:
         learner_path = checkpoint.save(learner_out, trainer.learner_state(state), it, keep=1,
-                                       meta={**meta_base, "env_steps": it * cfg.steps_per_iteration,
-                                             "kind": "learner"})
-    status = {"iteration": it, "total_iterations": total, "env_steps": it * cfg.steps_per_iteration,
+                                       meta={**meta_base, "env_steps": env_steps(it), "kind": "learner"})
+    status = {"iteration": it, "total_iterations": total, "env_steps": env_steps(it),
               "finished": it >= total, "chunk_stopped": chunk_stopped, "checkpoint": str(path),
               "resumed_from": resumed_from, "learner_checkpoint": str(learner_path) if learner_path else None,
               "compile_s": compile_s, "train_s": train_s,
-              "env_steps_per_s": (it - (int(meta.get("step", 0)) if last is not None else 0))
-              * cfg.steps_per_iteration / max(train_s, 1e-9)}
+              "env_steps_per_s": (env_steps(it) - steps0) / max(train_s, 1e-9)}
     (out / "status.json").write_text(json.dumps(status, indent=1))
     if status["finished"]:
         (out / "DONE").write_text(str(path) + "\n")
