@@ -204,6 +204,7 @@ def main():
               f"{e['mean_iters_cold']:.1f} / {e['mean_iters_warm']:.1f} | {e['status_ok_cold']:.3f} / {e['status_ok_warm']:.3f} | {e['first_call_s']:.1f} |",
               flush=True)
     res["throughput_total_s"] = time.perf_counter() - t0
+    write_json(args.out, res)  # the GPU table survives a failure below
 
     # (2) CPU single-problem float64 latency, beside DAQP; (3) float32 vs float64 accuracy
     cpu = jax.devices("cpu")[0]
@@ -223,6 +224,15 @@ def main():
         f32(args32[0]); ts32 = []
         for a in args32:
             t1 = time.perf_counter(); r = f32(a); jax.block_until_ready(r); ts32.append(time.perf_counter() - t1)
+    try:
+        import daqp  # noqa: F401  (a test extra; the GPU machine lacks it)
+    except ImportError:
+        print("\nDAQP not installed: CPU latency and accuracy against it skipped "
+              f"(wbcl_jax.hqp float64 median {1e6 * float(np.median(ts)):.0f} us, float32 {1e6 * float(np.median(ts32)):.0f} us)")
+        res["latency"] = dict(n=n_lat, jax_f64_median_us=1e6 * float(np.median(ts)), jax_f32_median_us=1e6 * float(np.median(ts32)),
+                              daqp="not installed")
+        write_json(args.out, res)
+        return
     td, xsd = [], []
     for p in probs:
         t1 = time.perf_counter(); xd = daqp_cascade(p); td.append(time.perf_counter() - t1); xsd.append(xd)

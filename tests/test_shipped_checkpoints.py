@@ -15,12 +15,13 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 FLAT_PD = REPO / "checkpoints" / "flat_pd"
 FLAT_WBC_FT = REPO / "checkpoints" / "flat_wbc_ft"
+FLAT_STIFF = REPO / "checkpoints" / "flat_stiff"
 
 
-@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT], ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF], ids=lambda p: p.name)
 def test_shipped_checkpoint_records_its_origin(path):
     meta = json.loads((path / "meta.json").read_text())
-    assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd")
+    assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd", "flat_stiff")
     assert meta["env_steps"] > 50_000_000 and meta["git_revision"]
     from wbcl_jax.rl.policy import Policy
 
@@ -43,3 +44,31 @@ def test_flat_pd_policy_walks_at_half_a_metre_per_second():
     err = metrics.steady_state_error(log, start_s=2.0)
     assert err < 0.1, err
     assert np.linalg.norm(log.base_pos[-1, :2] - log.base_pos[0, :2]) > 1.0  # it really went somewhere
+
+
+@pytest.mark.slow
+def test_flat_stiff_policy_walks_under_the_deployment_follower():
+    """The policy trained with the whole-body follower in the loop (experiments/flat_stiff.json),
+    student + estimator, deployment follower at 500 Hz with experiments/deploy/flat_stiff.toml
+    (torques capped at 20 N m, a limit it never trained with): at a 1 m/s command it walks, with no
+    torque hazard. (flat_pd under the same follower stands: checkpoints/README.md.)"""
+    from wbcl_jax.deploy import config as cfg_lib
+    from wbcl_jax.deploy.controllers import PolicyController
+    from wbcl_jax.deploy.interface import run_episode
+    from wbcl_jax.deploy.monitor import SafetyMonitor
+    from wbcl_jax.eval import metrics
+    from wbcl_jax.rl.policy import Policy
+    from wbcl_jax.robot import load_model, robot_spec
+
+    spec = robot_spec(load_model("flat"))
+    cfg = cfg_lib.load_deploy_config(REPO / "experiments" / "deploy" / "flat_stiff.toml", spec=spec)
+    ctrl = PolicyController.from_config(Policy.from_checkpoint(FLAT_STIFF), cfg)
+    monitor = SafetyMonitor(spec, control_dt=cfg.control_dt)
+    log = run_episode(ctrl, "flat", (1.0, 0.0, 0.0), 4.0, seed=0, control_dt=cfg.control_dt, monitor=monitor,
+                      plant=cfg.plant_options(), noise=cfg.noise)
+    assert not log.fell
+    err = metrics.steady_state_error(log, start_s=2.0)
+    assert err < 0.2, err
+    assert np.linalg.norm(log.base_pos[-1, :2] - log.base_pos[0, :2]) > 2.5
+    h = monitor.summary()
+    assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
