@@ -50,8 +50,9 @@ def test_flat_pd_policy_walks_at_half_a_metre_per_second():
 def test_flat_stiff_policy_walks_under_the_deployment_follower():
     """The policy trained with the whole-body follower in the loop (experiments/flat_stiff.json),
     student + estimator, deployment follower at 500 Hz with experiments/deploy/flat_stiff.toml
-    (torques capped at 20 N m, a limit it never trained with): at a 1 m/s command it walks, with no
-    torque hazard. (flat_pd under the same follower stands: checkpoints/README.md.)"""
+    (torques capped at 20 N m, a limit it never trained with): commanded 1 m/s from the spawn, it
+    walks, with no torque hazard. (flat_pd under the same follower stands; from a settled stand this
+    policy does not start either: checkpoints/README.md.)"""
     from wbcl_jax.deploy import config as cfg_lib
     from wbcl_jax.deploy.controllers import PolicyController
     from wbcl_jax.deploy.interface import run_episode
