@@ -16,9 +16,10 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 FLAT_PD = REPO / "checkpoints" / "flat_pd"
 FLAT_WBC_FT = REPO / "checkpoints" / "flat_wbc_ft"
 FLAT_STIFF = REPO / "checkpoints" / "flat_stiff"
+FLAT_STIFF_FT = REPO / "checkpoints" / "flat_stiff_ft"
 
 
-@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF], ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT], ids=lambda p: p.name)
 def test_shipped_checkpoint_records_its_origin(path):
     meta = json.loads((path / "meta.json").read_text())
     assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd", "flat_stiff")
@@ -53,23 +54,44 @@ def test_flat_stiff_policy_walks_under_the_deployment_follower():
     (torques capped at 20 N m, a limit it never trained with): commanded 1 m/s from the spawn, it
     walks, with no torque hazard. (flat_pd under the same follower stands; from a settled stand this
     policy does not start either: checkpoints/README.md.)"""
+    from wbcl_jax.eval import metrics
+
+    log, h = _deploy_flat_stiff(FLAT_STIFF, (1.0, 0.0, 0.0))
+    assert not log.fell
+    err = metrics.steady_state_error(log, start_s=2.0)
+    assert err < 0.2, err
+    assert np.linalg.norm(log.base_pos[-1, :2] - log.base_pos[0, :2]) > 2.5
+    assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
+
+
+def _deploy_flat_stiff(path, command, duration=4.0):
+    """4 s on flat ground in the deployment loop with experiments/deploy/flat_stiff.toml and the
+    safety monitor; ``command`` a (3,) tuple or a function of time."""
     from wbcl_jax.deploy import config as cfg_lib
     from wbcl_jax.deploy.controllers import PolicyController
     from wbcl_jax.deploy.interface import run_episode
     from wbcl_jax.deploy.monitor import SafetyMonitor
-    from wbcl_jax.eval import metrics
     from wbcl_jax.rl.policy import Policy
     from wbcl_jax.robot import load_model, robot_spec
 
     spec = robot_spec(load_model("flat"))
     cfg = cfg_lib.load_deploy_config(REPO / "experiments" / "deploy" / "flat_stiff.toml", spec=spec)
-    ctrl = PolicyController.from_config(Policy.from_checkpoint(FLAT_STIFF), cfg)
+    ctrl = PolicyController.from_config(Policy.from_checkpoint(path), cfg)
     monitor = SafetyMonitor(spec, control_dt=cfg.control_dt)
-    log = run_episode(ctrl, "flat", (1.0, 0.0, 0.0), 4.0, seed=0, control_dt=cfg.control_dt, monitor=monitor,
+    log = run_episode(ctrl, "flat", command, duration, seed=0, control_dt=cfg.control_dt, monitor=monitor,
                       plant=cfg.plant_options(), noise=cfg.noise)
+    return log, monitor.summary()
+
+
+@pytest.mark.slow
+def test_flat_stiff_ft_starts_walking_from_a_settled_stand():
+    """flat_stiff_ft (flat_stiff fine-tuned with commands resampled every 2 s, 15 % of them zero):
+    0.5 s standing at a zero command, then 1 m/s: it sets off (flat_stiff stays standing) and holds
+    the speed, with no torque hazard under the 20 N m cap."""
+    from wbcl_jax.eval import metrics
+
+    log, h = _deploy_flat_stiff(FLAT_STIFF_FT, lambda t: (0.0 if t < 0.5 else 1.0, 0.0, 0.0))
     assert not log.fell
-    err = metrics.steady_state_error(log, start_s=2.0)
-    assert err < 0.2, err
-    assert np.linalg.norm(log.base_pos[-1, :2] - log.base_pos[0, :2]) > 2.5
-    h = monitor.summary()
-    assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
+    assert metrics.steady_state_error(log, start_s=2.5) < 0.2
+    assert log.base_pos[-1, 0] - log.base_pos[int(0.5 / 0.002), 0] > 2.0
+    assert h["hazard_torque"] == 0, h
