@@ -301,6 +301,11 @@ def test_experiment_configs_load():
     for f in files:
         cfg = config_lib.load(f)
         assert cfg.num_iterations >= 1
+    # the next GPU run: flat_stiff with commands resampled often enough to learn starting and stopping
+    start = config_lib.load(REPO / "experiments" / "flat_stiff_start.json").env_config()
+    stiff = config_lib.load(REPO / "experiments" / "flat_stiff.json").env_config()
+    assert (start.commands.resample_s, start.commands.still_fraction) == (3.0, 0.15)
+    assert stiff.commands.resample_s == 10.0 and start.commands.lin_x_max == stiff.commands.lin_x_max
 
 
 # ---------------------------------------------------------------------------- CLI end to end
