@@ -224,13 +224,15 @@ def main():
         f32(args32[0]); ts32 = []
         for a in args32:
             t1 = time.perf_counter(); r = f32(a); jax.block_until_ready(r); ts32.append(time.perf_counter() - t1)
+    res["latency"] = dict(n=n_lat, jax_f64_median_us=1e6 * float(np.median(ts)), jax_f64_p90_us=1e6 * float(np.percentile(ts, 90)),
+                          jax_f32_median_us=1e6 * float(np.median(ts32)))
     try:
         import daqp  # noqa: F401  (a test extra; the GPU machine lacks it)
     except ImportError:
-        print("\nDAQP not installed: CPU latency and accuracy against it skipped "
-              f"(wbcl_jax.hqp float64 median {1e6 * float(np.median(ts)):.0f} us, float32 {1e6 * float(np.median(ts32)):.0f} us)")
-        res["latency"] = dict(n=n_lat, jax_f64_median_us=1e6 * float(np.median(ts)), jax_f32_median_us=1e6 * float(np.median(ts32)),
-                              daqp="not installed")
+        L = res["latency"]
+        print("\nDAQP not installed: the comparison with it skipped "
+              f"(wbcl_jax.hqp float64 median {L['jax_f64_median_us']:.0f} us, float32 {L['jax_f32_median_us']:.0f} us)")
+        res["latency"]["daqp"] = "not installed"
         write_json(args.out, res)
         return
     td, xsd = [], []
@@ -239,9 +241,7 @@ def main():
     n64 = np.array([slack_norms(p, x) for p, x in zip(probs, xs64)])
     n32 = np.array([slack_norms(p, x) for p, x in zip(probs, xs32)])
     nd = np.array([slack_norms(p, x) for p, x in zip(probs, xsd)])
-    res["latency"] = dict(n=n_lat, jax_f64_median_us=1e6 * float(np.median(ts)), jax_f64_p90_us=1e6 * float(np.percentile(ts, 90)),
-                          jax_f32_median_us=1e6 * float(np.median(ts32)),
-                          daqp_cascade_median_us=1e6 * float(np.median(td)), daqp_cascade_p90_us=1e6 * float(np.percentile(td, 90)))
+    res["latency"].update(daqp_cascade_median_us=1e6 * float(np.median(td)), daqp_cascade_p90_us=1e6 * float(np.percentile(td, 90)))
     # Lexicographic order decides which answer is better: at the first level where the two differ
     # (by more than 1e-7 relative), the lower slack norm. The DAQP cascade's regularisation and
     # slack margins (1e-9) can buy a lower slack further down for a higher one above.

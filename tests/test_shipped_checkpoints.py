@@ -93,5 +93,5 @@ def test_flat_stiff_ft_starts_walking_from_a_settled_stand():
     log, h = _deploy_flat_stiff(FLAT_STIFF_FT, lambda t: (0.0 if t < 0.5 else 1.0, 0.0, 0.0))
     assert not log.fell
     assert metrics.steady_state_error(log, start_s=2.5) < 0.2
-    assert log.base_pos[-1, 0] - log.base_pos[int(0.5 / 0.002), 0] > 2.0
+    assert log.base_pos[-1, 0] - log.base_pos[np.searchsorted(log.t, 0.5), 0] > 2.0
     assert h["hazard_torque"] == 0, h
