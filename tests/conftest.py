@@ -15,6 +15,21 @@ OPT_FLAG = "--xla_backend_optimization_level"
 if OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_FLAG}=0".strip()
 
+# A persistent compilation cache for the session, shared with the notebooks' kernels and the CLI
+# subprocesses (they inherit the environment): many tests build their own env or follower and jit it,
+# so the same program (same HLO, same options) is compiled several times in one run, and again after
+# the map-count guard below drops the in-memory caches. Fresh per session, so the suite's time
+# is what a clean clone sees; name a directory in JAX_COMPILATION_CACHE_DIR to keep one.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
+    import tempfile
+
+    _cache_dir = tempfile.mkdtemp(prefix="wbcl_jax_test_cache_")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache_dir
+    atexit.register(shutil.rmtree, _cache_dir, ignore_errors=True)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+
 import gc  # noqa: E402
 
 import jax  # noqa: E402

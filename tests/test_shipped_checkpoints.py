@@ -17,12 +17,13 @@ FLAT_PD = REPO / "checkpoints" / "flat_pd"
 FLAT_WBC_FT = REPO / "checkpoints" / "flat_wbc_ft"
 FLAT_STIFF = REPO / "checkpoints" / "flat_stiff"
 FLAT_STIFF_FT = REPO / "checkpoints" / "flat_stiff_ft"
+FLAT_STIFF_START = REPO / "checkpoints" / "flat_stiff_start"
 
 
-@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT], ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT, FLAT_STIFF_START], ids=lambda p: p.name)
 def test_shipped_checkpoint_records_its_origin(path):
     meta = json.loads((path / "meta.json").read_text())
-    assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd", "flat_stiff")
+    assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd", "flat_stiff", "flat_stiff_start")
     assert meta["env_steps"] > 50_000_000 and meta["git_revision"]
     from wbcl_jax.rl.policy import Policy
 
@@ -64,8 +65,45 @@ def test_flat_stiff_policy_walks_under_the_deployment_follower():
     assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
 
 
-def _deploy_flat_stiff(path, command, duration=4.0):
-    """4 s on flat ground in the deployment loop with experiments/deploy/flat_stiff.toml and the
+@pytest.mark.slow
+def test_flat_stiff_start_tracks_half_a_metre_per_second_after_setting_off():
+    """flat_stiff_start (experiments/flat_stiff_start.json on the GPU, from flat_stiff_ft): 0.5 s at
+    zero, 1 m/s to set off, then 0.5 m/s, which it tracks within the issue's 0.1 m/s under the
+    deployment follower (student + estimator, 20 N m cap, no torque hazard). flat_stiff stops at
+    0.5 m/s after 1 m/s; from a stand, 0.5 m/s still leaves this policy standing (README)."""
+    from wbcl_jax.eval import metrics
+
+    log, h = _deploy_flat_stiff(FLAT_STIFF_START, lambda t: (0.0 if t < 0.5 else 1.0 if t < 2.5 else 0.5, 0.0, 0.0),
+                                duration=5.5)
+    assert not log.fell
+    err = metrics.steady_state_error(log, start_s=3.5)
+    assert err < 0.1, err
+    i = np.searchsorted(log.t, 3.5)
+    vx = (log.base_pos[-1, 0] - log.base_pos[i, 0]) / (log.t[-1] - log.t[i])
+    assert 0.4 < vx < 0.6, vx  # it walks at 0.5 m/s: standing would be an error of 0.5
+    assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
+
+
+@pytest.mark.slow
+def test_flat_stiff_start_walks_at_half_a_metre_per_second_with_its_training_follower():
+    """The issue's flat-ground criterion from the spawn: flat_stiff_start, student + estimator, under
+    the follower it was trained with (training stack once per policy step, 50 Hz;
+    experiments/deploy/flat_stiff_50hz.toml) with torques capped at 20 N m at deployment: 0.5 m/s is
+    tracked within 0.1 m/s, no torque hazard. (flat_stiff under the same follower stands.)"""
+    from wbcl_jax.eval import metrics
+
+    log, h = _deploy_flat_stiff(FLAT_STIFF_START, (0.5, 0.0, 0.0), duration=6.0, config="flat_stiff_50hz.toml")
+    assert not log.fell
+    err = metrics.steady_state_error(log, start_s=3.0)
+    assert err < 0.1, err
+    i = np.searchsorted(log.t, 3.0)
+    vx = (log.base_pos[-1, 0] - log.base_pos[i, 0]) / (log.t[-1] - log.t[i])
+    assert 0.4 < vx < 0.6, vx
+    assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
+
+
+def _deploy_flat_stiff(path, command, duration=4.0, config="flat_stiff.toml"):
+    """``duration`` s on flat ground in the deployment loop with experiments/deploy/``config`` and the
     safety monitor; ``command`` a (3,) tuple or a function of time."""
     from wbcl_jax.deploy import config as cfg_lib
     from wbcl_jax.deploy.controllers import PolicyController
@@ -75,7 +113,7 @@ def _deploy_flat_stiff(path, command, duration=4.0):
     from wbcl_jax.robot import load_model, robot_spec
 
     spec = robot_spec(load_model("flat"))
-    cfg = cfg_lib.load_deploy_config(REPO / "experiments" / "deploy" / "flat_stiff.toml", spec=spec)
+    cfg = cfg_lib.load_deploy_config(REPO / "experiments" / "deploy" / config, spec=spec)
     ctrl = PolicyController.from_config(Policy.from_checkpoint(path), cfg)
     monitor = SafetyMonitor(spec, control_dt=cfg.control_dt)
     log = run_episode(ctrl, "flat", command, duration, seed=0, control_dt=cfg.control_dt, monitor=monitor,
