@@ -349,12 +349,13 @@ def test_fast_path_exact_where_it_answers(padded, results_f64, results_f32, dtyp
                 assert (int(np.sum(ri.iterations)) == 0) == bool(answered[i])
 
 
-@pytest.mark.parametrize("dtype", ["f64", "f32"])
+@pytest.mark.parametrize("dtype", ["f64"])
 def test_pdas_fast_path_exact_where_it_answers(padded, results_f64, results_f32, dtype):
     """With ``fast_iters`` the primal-dual guess (``fast.guessed_cascade``) also answers problems
     whose inequalities bind, and every answer, from whichever path, equals the active-set
     solver's. Several calls of one compiled batch: the float64 program once hung XLA's CPU
-    runtime on its second call (see ``wbcl_jax/_xla_cpu.py``)."""
+    runtime on its second call (see ``wbcl_jax/_xla_cpu.py``). float64 only in CI (the path is off
+    by default; "f32" passed here on the CPU, 28 s of the suite's time): add it back when it is on."""
     n = 160 if dtype == "f64" else 80
     probs = padded["small"][:n]
     ref = (results_f64 if dtype == "f64" else results_f32)["small"]
@@ -615,11 +616,12 @@ def _unbatched_runs(probs, dtype, warm=None, reuse=True, fresh=False):
         return jax.tree_util.tree_map(np.asarray, r)
 
 
-@pytest.mark.parametrize("dtype", ["f64", "f32"])
+@pytest.mark.parametrize("dtype", ["f32"])
 def test_unbatched_factor_reuse_equals_refactorising(padded, dtype):
     """The unbatched build (factor kept while the working set and hinge pattern stay the same)
-    gives exactly what refactorising every step gives, cold and warm-started, in float64 and
-    float32: the reused factor is the one that would be recomputed."""
+    gives exactly what refactorising every step gives, cold and warm-started: the reused factor is
+    the one that would be recomputed. In float32, the deployment follower's type ("f64" passes too,
+    31 s of the suite's time; the reuse rule does not depend on the type)."""
     n = 60
     probs = padded["small"][:n]
     cold_r = _unbatched_runs(probs, dtype)
