@@ -354,7 +354,7 @@ def test_pdas_fast_path_exact_where_it_answers(padded, results_f64, results_f32,
     """With ``fast_iters`` the primal-dual guess (``fast.guessed_cascade``) also answers problems
     whose inequalities bind, and every answer, from whichever path, equals the active-set
     solver's. Several calls of one compiled batch: the float64 program once hung XLA's CPU
-    runtime on its second call (see ``wbcl_jax/_xla_cpu.py``). float64 only in CI (the path is off
+    runtime on its second call (see ``wbcl_jax/_xla_cpu.py``). float64 only (the path is off
     by default; "f32" passed here on the CPU, 28 s of the suite's time): add it back when it is on."""
     n = 160 if dtype == "f64" else 80
     probs = padded["small"][:n]
