@@ -99,3 +99,28 @@ def flat_env():
 def flat_fns(flat_env):
     """(reset, step) jitted and vmapped over N_ENVS envs."""
     return jax.jit(jax.vmap(flat_env.reset)), jax.jit(jax.vmap(flat_env.step))
+
+
+# What the persistent cache above saves, counted in this process (the notebook kernels and CLI
+# subprocesses count their own hits, not here), printed at the end of the run.
+_CACHE_STATS = {"hits": 0, "saved_s": 0.0}
+
+
+def _on_event(event, **kwargs):
+    if event == "/jax/compilation_cache/cache_hits":
+        _CACHE_STATS["hits"] += 1
+
+
+def _on_duration(event, duration, **kwargs):
+    if event == "/jax/compilation_cache/compile_time_saved_sec":
+        _CACHE_STATS["saved_s"] += duration
+
+
+jax.monitoring.register_event_listener(_on_event)
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+
+def pytest_terminal_summary(terminalreporter):
+    terminalreporter.write_line(
+        f"persistent compilation cache (pytest process): {_CACHE_STATS['hits']} hits, "
+        f"{_CACHE_STATS['saved_s']:.0f} s of compile time saved")
