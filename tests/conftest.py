@@ -16,10 +16,11 @@ if OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_FLAG}=0".strip()
 
 # A persistent compilation cache for the session, shared with the notebooks' kernels and the CLI
-# subprocesses (they inherit the environment): many tests build their own env or follower and jit it,
-# so the same program (same HLO, same options) is compiled several times in one run, and again after
-# the map-count guard below drops the in-memory caches. Fresh per session, so the suite's time
-# is what a clean clone sees; name a directory in JAX_COMPILATION_CACHE_DIR to keep one.
+# subprocesses (they inherit the environment), so that a program compiled again (same HLO, same
+# options: another test's own jit of it, or a recompile after the map-count guard below drops the
+# in-memory caches) is read back. It saves little (design.md: 27 s in one run; the tests' programs
+# mostly differ). Fresh per session, so the suite's time is what a clean clone sees; name a
+# directory in JAX_COMPILATION_CACHE_DIR to keep one.
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     import atexit
     import shutil
