@@ -62,7 +62,7 @@ def test_flat_stiff_policy_walks_under_the_deployment_follower():
     err = metrics.steady_state_error(log, start_s=2.0)
     assert err < 0.2, err
     assert np.linalg.norm(log.base_pos[-1, :2] - log.base_pos[0, :2]) > 2.5
-    assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
+    _assert_no_torque_hazard(h)
 
 
 @pytest.mark.slow
@@ -78,10 +78,9 @@ def test_flat_stiff_start_tracks_half_a_metre_per_second_after_setting_off():
     assert not log.fell
     err = metrics.steady_state_error(log, start_s=3.5)
     assert err < 0.1, err
-    i = np.searchsorted(log.t, 3.5)
-    vx = (log.base_pos[-1, 0] - log.base_pos[i, 0]) / (log.t[-1] - log.t[i])
+    vx = _mean_vx(log, start_s=3.5)
     assert 0.4 < vx < 0.6, vx  # it walks at 0.5 m/s: standing would be an error of 0.5
-    assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
+    _assert_no_torque_hazard(h)
 
 
 @pytest.mark.slow
@@ -98,9 +97,19 @@ def test_flat_stiff_start_sets_off_at_half_a_metre_per_second_with_its_training_
     assert not log.fell
     err = metrics.steady_state_error(log, start_s=3.0)
     assert err < 0.15, err
-    i = np.searchsorted(log.t, 3.0)
-    vx = (log.base_pos[-1, 0] - log.base_pos[i, 0]) / (log.t[-1] - log.t[i])
+    vx = _mean_vx(log, start_s=3.0)
     assert 0.4 < vx < 0.65, vx
+    _assert_no_torque_hazard(h)
+
+
+def _mean_vx(log, start_s):
+    """Mean forward speed [m/s] from ``start_s`` to the end, from the trunk's displacement."""
+    i = np.searchsorted(log.t, start_s)
+    return (log.base_pos[-1, 0] - log.base_pos[i, 0]) / (log.t[-1] - log.t[i])
+
+
+def _assert_no_torque_hazard(h):
+    """No torque-hazard tick, and no torque above flat_stiff.toml's 20 N m cap."""
     assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
 
 
