@@ -17,9 +17,13 @@ if OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
 # XLA's older loop / reduction emitters for the CPU fusions, again unless the caller chose: they
 # compile faster (2026-12-22, AMD EPYC 2 vCPU, jaxlib 0.10.2, -O0, fresh processes: the 2-env
 # step of the flat env 15.1 -> 9.5 s, the batched follower solve 22.6 -> 19.2 s, run times alike).
+# An unknown name in XLA_FLAGS aborts the process, so only for the jaxlib checked (0.10).
 EMITTER_FLAG = "--xla_cpu_use_fusion_emitters"
 if EMITTER_FLAG not in os.environ["XLA_FLAGS"]:
-    os.environ["XLA_FLAGS"] = f"{os.environ['XLA_FLAGS']} {EMITTER_FLAG}=false"
+    from importlib import metadata  # not jax: it reads its environment settings on import
+
+    if metadata.version("jaxlib").split(".")[:2] == ["0", "10"]:
+        os.environ["XLA_FLAGS"] = f"{os.environ['XLA_FLAGS']} {EMITTER_FLAG}=false"
 
 # A persistent compilation cache for the session, shared with the notebooks' kernels and the CLI
 # subprocesses (they inherit the environment), so that a program compiled again (same HLO, same
