@@ -58,6 +58,8 @@ def test_pd_follower_stands_for_2s(flat_fns):
     assert np.all(np.abs(z[25:] - stand) < 0.02), z[:, 0]
     assert np.all(np.abs(np.asarray(qpos[-1, :, :2])) < 0.05)  # no drift
     assert np.all(np.isfinite(np.asarray(metrics["energy"])))
+    # Standing: every foot down, so no air time is running (the optional feet_air_time term).
+    assert np.asarray(s.info["contact"]).all() and not np.asarray(s.info["feet_air_time"]).any()
 
 
 def test_mjx_matches_mujoco_c_on_the_same_controls():
@@ -191,6 +193,34 @@ def test_total_reward_uses_the_papers_weights_and_penalty_curriculum():
     assert float(full) == pytest.approx(5.5 * 0.02 - 0.0008 * 0.02 * 100)
     none = rewards.total_reward(terms, w, 0.02, 0.0, ("energy",))
     assert float(none) == pytest.approx(5.5 * 0.02)
+
+
+def test_feet_air_time_pays_swings_longer_than_the_target():
+    """Foot 0 swings for k steps and lands; the other five stay down. With one step of contact
+    memory the step it lifts off still counts as down, so it lands after (k - 1) dt in the air."""
+    dt, target = 0.02, 0.5
+    walk = jnp.array([0.5, 0.0, 0.0])
+
+    def swing(k, cmd=walk):
+        air, last = jnp.zeros(6), jnp.ones(6, bool)
+        out = []
+        for c0 in [True] + [False] * k + [True, True]:
+            c = jnp.ones(6, bool).at[0].set(c0)
+            air, term = rewards.feet_air_time(air, last, c, cmd=cmd, dt=dt, target=target)
+            out.append(float(term))
+            last = c
+        return np.array(out), np.asarray(air)
+
+    terms, air = swing(30)
+    assert terms[:-2] == pytest.approx(0.0) and terms[-1] == 0.0       # scored once, at touch-down
+    assert terms[-2] == pytest.approx(29 * dt - target)                # 0.58 s in the air: +0.08
+    assert not air.any()
+    assert swing(5)[0].sum() == pytest.approx(4 * dt - target)          # a shuffle costs
+    assert swing(30, cmd=jnp.array([0.05, 0.0, 0.3]))[0].sum() == 0.0  # standing (turning) is not scored
+    # Off by default: the paper's Table II rewards are the default reward.
+    assert EnvConfig().reward_weights["feet_air_time"] == 0.0
+    with pytest.raises(ValueError, match="air_time_target"):
+        EnvConfig(air_time_target=-0.1)
 
 
 # ---------------------------------------------------------------- hazards on synthetic trajectories

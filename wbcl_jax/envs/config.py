@@ -14,6 +14,10 @@ PAPER_REWARD_WEIGHTS = {
     "action_rate": 0.001,
     "action_jerk": 0.0002,
 }
+# Terms beyond the paper's Table II, off (weight 0) by default so the paper's rewards stay the default.
+# feet_air_time (legged_gym's): pays each foot's swing time minus air_time_target at touch-down, so
+# low commands are walked with steps rather than by sliding the feet (docs/training.md).
+EXTRA_REWARD_WEIGHTS = {"feet_air_time": 0.0}
 # Terms the reward curriculum scales (penalties start small, reach the paper's weights).
 PENALTY_TERMS = ("joint_motion", "energy", "lin_vel_z", "action_rate", "action_jerk")
 
@@ -64,8 +68,9 @@ class EnvConfig:
     action_scale: float = 0.5
     history_length: int = 32  # k, the TCNs' past observations
     max_tilt: float = 1.0  # rad between the trunk's z and the world's z before termination
-    reward_weights: dict = dataclasses.field(default_factory=lambda: dict(PAPER_REWARD_WEIGHTS))
+    reward_weights: dict = dataclasses.field(default_factory=lambda: {**PAPER_REWARD_WEIGHTS, **EXTRA_REWARD_WEIGHTS})
     tracking_sigma: float = 0.25  # g(x) = exp(-|x|^2 / sigma)
+    air_time_target: float = 0.2  # s, feet_air_time's break-even swing (legged_gym: 0.5; design.md)
     commands: CommandConfig = CommandConfig()
     randomization: RandomizationConfig = RandomizationConfig()
     safety: SafetyConfig = SafetyConfig()
@@ -78,9 +83,12 @@ class EnvConfig:
     spawn_clearance: float | None = 0.005
 
     def __post_init__(self):
-        unknown = set(self.reward_weights) - set(PAPER_REWARD_WEIGHTS)
+        known = {**PAPER_REWARD_WEIGHTS, **EXTRA_REWARD_WEIGHTS}
+        unknown = set(self.reward_weights) - set(known)
         if unknown:
-            raise ValueError(f"reward_weights: unknown terms {sorted(unknown)}; known {sorted(PAPER_REWARD_WEIGHTS)}")
+            raise ValueError(f"reward_weights: unknown terms {sorted(unknown)}; known {sorted(known)}")
+        if self.air_time_target < 0:
+            raise ValueError(f"air_time_target must be >= 0, got {self.air_time_target}")
         if self.ctrl_dt <= 0 or self.episode_length <= 0 or self.history_length < 1:
             raise ValueError("ctrl_dt, episode_length and history_length must be positive")
         lo, hi = self.randomization.friction

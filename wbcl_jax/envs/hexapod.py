@@ -49,7 +49,7 @@ PRIV_SIZE = 76
 EST_SIZE = 10
 METRIC_KEYS = (
     "tracking_lin_vel", "tracking_ang_vel", "joint_motion", "energy", "lin_vel_z", "action_rate",
-    "action_jerk", "hazard_slip", "hazard_torque", "hazard_collision", "max_slip", "max_torque",
+    "action_jerk", "feet_air_time", "hazard_slip", "hazard_torque", "hazard_collision", "max_slip", "max_torque",
     "terminated", "nonfinite", "terrain_level", "lin_vel_error", "follower_fallback", "follower_iterations",
 )
 
@@ -218,6 +218,7 @@ class HexapodEnv(Env):
             "follower_state": self.follower.init_state(),
             "hazards": safety.init_hazards(jnp.zeros((6, 2)), contact),
             "contact": contact,
+            "feet_air_time": jnp.zeros(6),
             "truncation": jnp.zeros(()),
             "episode_done": jnp.zeros(()),
         })
@@ -329,10 +330,13 @@ class HexapodEnv(Env):
         terms = rewards_lib.reward_terms(cmd=info["command"], v_body=v_body, w_body=w_body, dqd=dqd, qd=qd,
                                          tau=tau, actions=(action, last[0], last[1], last[2]),
                                          sigma=self.cfg.tracking_sigma)
+        contact = self._contacts(data)
+        air_time, terms["feet_air_time"] = rewards_lib.feet_air_time(
+            info["feet_air_time"], info["contact"], contact, cmd=info["command"], dt=self.cfg.ctrl_dt,
+            target=self.cfg.air_time_target)
         reward = rewards_lib.total_reward(terms, self.cfg.reward_weights, self.cfg.ctrl_dt,
                                           info["penalty_scale"], PENALTY_TERMS)
 
-        contact = self._contacts(data)
         foot_xy = data.site_xpos[self.spec.foot_site_ids, :2]
         q = data.qpos[self.spec.qpos_adr]
         hazards, counts, slip = safety.update_hazards(
@@ -362,6 +366,7 @@ class HexapodEnv(Env):
             "last_actions": jnp.stack([action, last[0], last[1]]),
             "last_qvel": data.qvel, "last_tau": tau, "follower_state": fstate, "hazards": hazards,
             "truncation": truncated.astype(jnp.float32), "history": history, "contact": contact,
+            "feet_air_time": air_time,
             "episode_done": done.astype(jnp.float32),
         })
         obs = self._observations(data, info, contact, history)

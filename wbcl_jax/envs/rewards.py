@@ -1,4 +1,4 @@
-"""The paper's Table II reward terms, each a pure function of arrays (positive = good)."""
+"""The paper's Table II reward terms and one optional extra, each a pure function of arrays (positive = good)."""
 
 from __future__ import annotations
 
@@ -41,3 +41,17 @@ def total_reward(terms: dict, weights: dict, dt: float, penalty_scale, penalty_t
             w = w * penalty_scale
         r = r + w * v
     return r
+
+
+def feet_air_time(air_time, last_contact, contact, *, cmd, dt: float, target: float, min_command: float = 0.1):
+    """legged_gym's feet air-time term, for foot contacts (6,) bool of this and the previous step.
+
+    A foot counts as down while it touches now or touched one step ago (a bouncing foot lands
+    once); ``air_time`` (6,) is the time it has been up. At touch-down it scores that time minus
+    ``target``: swings longer than ``target`` pay, shuffles cost. Nothing while the planar command
+    is below ``min_command`` (standing is not asked to step). Returns (new air_time, term)."""
+    down = contact | last_contact
+    landing = (air_time > 0) & down
+    term = jnp.sum(jnp.where(landing, air_time - target, 0.0))
+    term = jnp.where(jnp.linalg.norm(cmd[:2]) > min_command, term, 0.0)
+    return jnp.where(down, 0.0, air_time + dt), term
