@@ -28,8 +28,8 @@ if EMITTER_FLAG not in os.environ["XLA_FLAGS"]:
 # A persistent compilation cache for the session, shared with the notebooks' kernels and the CLI
 # subprocesses (they inherit the environment), so that a program compiled again (same HLO, same
 # options: another test's own jit of it, or a recompile after the map-count guard below drops the
-# in-memory caches) is read back. It saves little (design.md: 27 s in one run; the tests' programs
-# mostly differ). Fresh per session, so the suite's time is what a clean clone sees; name a
+# in-memory caches) is read back: notebook 03's training step for test_rl.py, a few others (design.md,
+# Tests; the tests' programs mostly differ). Fresh per session, so the suite's time is what a clean clone sees; name a
 # directory in JAX_COMPILATION_CACHE_DIR to keep one.
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     import atexit
