@@ -17,19 +17,12 @@ import pytest
 from wbcl_jax.rl import checkpoint
 from wbcl_jax.rl import config as config_lib
 
-TINY = {
-    "name": "tiny",
-    "num_envs": 4,
-    "unroll_length": 4,
-    "total_steps": 48,
-    "env": {"history_length": 4, "episode_length": 12},
-    "ppo": {"num_epochs": 1, "num_minibatches": 2},
-    "curriculum": {"penalty_ramp_iters": 4, "cmd_mode": "linear", "cmd_ramp_iters": 4},
-    "checkpoint_every": 2,
-}
+REPO = pathlib.Path(__file__).resolve().parents[1]
+# The smallest training config; notebook 03 runs the same file under the suite (WBCL_NOTEBOOK_SMALL), so
+# the training step is compiled once between them through the shared compilation cache.
+TINY = json.loads((REPO / "experiments" / "tiny.json").read_text())
 # orbax closes its asyncio loop after a failed read; the leftover callback warning is harmless.
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
