@@ -18,6 +18,7 @@ FLAT_WBC_FT = REPO / "checkpoints" / "flat_wbc_ft"
 FLAT_STIFF = REPO / "checkpoints" / "flat_stiff"
 FLAT_STIFF_FT = REPO / "checkpoints" / "flat_stiff_ft"
 FLAT_STIFF_START = REPO / "checkpoints" / "flat_stiff_start"
+E2E = REPO / "checkpoints" / "e2e"
 
 
 @pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT, FLAT_STIFF_START], ids=lambda p: p.name)
@@ -29,6 +30,32 @@ def test_shipped_checkpoint_records_its_origin(path):
 
     pol = Policy.from_checkpoint(path)
     assert pol.cfg.networks.method == "wbcl" and pol.history_length == 32
+
+
+def test_shipped_e2e_baseline_records_its_origin():
+    meta = json.loads((E2E / "meta.json").read_text())
+    assert meta["kind"] == "learner" and meta["config"]["name"] == "e2e" and meta["config"]["follower"] == "pd"
+    assert meta["config"]["env"]["scene"] == "terrain_grid" and meta["env_steps"] > 200_000_000
+    from wbcl_jax.rl.policy import Policy
+
+    assert Policy.from_checkpoint(E2E).cfg.networks.method == "e2e"
+
+
+@pytest.mark.slow
+def test_e2e_baseline_walks_on_flat_ground_with_pd():
+    """The E2E baseline (experiments/e2e.json, 211M env steps on the terrain grid), PD follower, C
+    engine, 0.5 m/s: it walks without a fall (measured: error 0.155 m/s over 2-4 s, 2.55 m in 4 s: it
+    overshoots, as checkpoints/README.md says), so the Table IV row measures a walking policy."""
+    from wbcl_jax.baselines import policy_controller
+    from wbcl_jax.deploy.interface import run_episode
+    from wbcl_jax.eval import metrics
+    from wbcl_jax.rl.policy import Policy
+
+    log = run_episode(policy_controller(Policy.from_checkpoint(E2E), "pd", "e2e"), "flat", (0.5, 0.0, 0.0), 4.0, seed=0)
+    assert not log.fell
+    err = metrics.steady_state_error(log, start_s=2.0)
+    assert err < 0.3, err
+    assert np.linalg.norm(log.base_pos[-1, :2] - log.base_pos[0, :2]) > 1.5
 
 
 @pytest.mark.slow
