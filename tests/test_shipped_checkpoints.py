@@ -45,13 +45,13 @@ def test_shipped_e2e_baseline_records_its_origin():
 def test_e2e_baseline_walks_on_flat_ground_with_pd():
     """The E2E baseline (experiments/e2e.json, 211M env steps on the terrain grid), PD follower, C
     engine, 0.5 m/s: it walks without a fall (measured: error 0.155 m/s over 2-4 s, 2.55 m in 4 s: it
-    overshoots, as checkpoints/README.md says), so the Table IV row measures a walking policy."""
-    from wbcl_jax.baselines import policy_controller
+    overshoots, as checkpoints/README.md says), so the Table IV row measures a walking policy.
+    Built as the eval builds the method (make_controller: PD follower, the method check)."""
+    from wbcl_jax.baselines import make_controller
     from wbcl_jax.deploy.interface import run_episode
     from wbcl_jax.eval import metrics
-    from wbcl_jax.rl.policy import Policy
 
-    log = run_episode(policy_controller(Policy.from_checkpoint(E2E), "pd", "e2e"), "flat", (0.5, 0.0, 0.0), 4.0, seed=0)
+    log = run_episode(make_controller("e2e", E2E), "flat", (0.5, 0.0, 0.0), 4.0, seed=0)
     assert not log.fell
     err = metrics.steady_state_error(log, start_s=2.0)
     assert err < 0.3, err
