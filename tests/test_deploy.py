@@ -177,6 +177,38 @@ def test_fall_is_detected_and_stops_the_episode():
     assert log.fell and len(log) == 25
 
 
+def test_episode_stops_where_stop_when_holds():
+    """A course trial ends at its goal (the eval's ``goal_reached``), so walking on past the end of
+    the course's heightfield cannot turn a success into a fall."""
+    from wbcl_jax.eval import metrics
+    from wbcl_jax.eval.experiments import goal_reached
+
+    log = run_episode(StandController(), "flat", np.zeros(3), 0.5, stop_when=lambda tr: tr.t >= 0.1 - 1e-9)
+    assert len(log) == 51 and log.t[-1] == pytest.approx(0.1) and not log.fell
+    log = run_episode(StandController(), "slope", np.zeros(3), 0.5, init={"xy": (7.5, 0.0)},
+                      stop_when=goal_reached(6.85))
+    assert len(log) == 1 and metrics.success(log, 6.85)
+    log = run_episode(StandController(), "slope", np.zeros(3), 0.05, stop_when=goal_reached(6.85))
+    assert len(log) == 25 and not metrics.success(log, 6.85)
+
+
+def test_steer_changes_the_command_the_controller_gets():
+    """``steer`` (the eval's operator) sees the truth and the command; the controller gets its output."""
+    seen = []
+
+    class Spy(StandController):
+        def __call__(self, s, command):
+            seen.append(np.array(command))
+            return super().__call__(s, command)
+
+    log = run_episode(Spy(), "flat", np.array([0.5, 0.0, 0.0]), 0.01,
+                      steer=lambda tr, c: c + np.array([0.0, 0.0, 0.1 + tr.base_pos[1]]))
+    np.testing.assert_allclose(np.stack(seen)[:, 2], 0.1 + log.base_pos[:, 1])
+    np.testing.assert_allclose(log.command, np.stack(seen))
+    with pytest.raises(ValueError, match="steer"):
+        run_episode(StandController(), "flat", np.zeros(3), 0.01, steer=lambda tr, c: c[:2])
+
+
 def test_run_episode_rejects_bad_input():
     with pytest.raises(ValueError, match="command"):
         run_episode(StandController(), "flat", np.zeros(2), 0.01)
@@ -662,6 +694,20 @@ def test_cli(ckpt, tmp_path, capsys):
     assert rep["config"]["stand_time"] == 0.05
     assert set(rep["hazards"]) >= {"hazard_slip", "hazard_torque", "hazard_collision"}
     assert np.load(tmp_path / "log.npz")["tau"].shape == (20, 18)
+    # --operator: the heading hold replaces the yaw-rate command (0.3 rad/s asked, ~0 given at heading 0)
+    rc = main(["--checkpoint", str(ckpt), "--duration", "0.04", "--follower", "pd", "--command", "0.2", "0", "0.3",
+               "--log", str(tmp_path / "op.npz"), "--operator"])
+    assert rc == 0
+    from wbcl_jax.deploy.operator import Operator
+
+    lg = np.load(tmp_path / "op.npz")
+    assert np.all(np.abs(lg["command"][:, 2]) < 0.05) and np.all(lg["command"][:, 0] == 0.2)
+    heading = np.arctan2(2 * (lg["base_quat"][:, 0] * lg["base_quat"][:, 3] + lg["base_quat"][:, 1] * lg["base_quat"][:, 2]),
+                         1 - 2 * (lg["base_quat"][:, 2] ** 2 + lg["base_quat"][:, 3] ** 2))
+    op = Operator()
+    want = np.clip(op.k_heading * (np.clip(-op.k_lateral * lg["base_pos"][:, 1], -op.max_heading, op.max_heading) - heading),
+                   -op.max_yaw_rate, op.max_yaw_rate)
+    np.testing.assert_allclose(lg["command"][:, 2], want, atol=1e-9)
     bad = tmp_path / "bad.toml"
     bad.write_text('[follower_config]\njoint_range = { RF_HFE = [-2.0, 1.0] }\n')
     assert main(["--checkpoint", str(ckpt), "--config", str(bad)]) == 2

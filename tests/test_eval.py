@@ -79,7 +79,7 @@ def _main(argv):
 @pytest.fixture(scope="module")
 def evaluated(ckpts, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
-    argv = ["--experiment", "all", "--quick", "--duration", DURATION, "--out", str(out), "--no-progress",
+    argv = ["--experiment", "all", "--quick", "--duration", DURATION, "--out", str(out), "--no-progress", "--video",
             "--methods", "ours", "e2e", "rma",
             "--checkpoint", f"ours={ckpts['ours']}", f"e2e={ckpts['e2e']}", f"rma={ckpts['rma']}"]
     rc, stdout, stderr = _main(argv)
@@ -111,6 +111,22 @@ def test_all_files_written(evaluated):
     for p in out.glob("*.png"):
         data = p.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, p
+
+
+def test_video_of_each_scenarios_first_trial(evaluated):
+    """--video: one GIF per scenario's first trial (every table scenario of every method, every
+    variant of the other experiments), named in its episode record."""
+    out, _ = evaluated
+    for name in ("table", "friction", "rom", "followers"):
+        eps = _csv(out / f"{name}_episodes.csv")
+        first = [e for e in eps if int(e["seed"]) == 0]
+        assert first and all(e["video"] for e in first), name
+        for e in first:
+            data = (out / e["video"]).read_bytes()
+            assert data[:6] in (b"GIF87a", b"GIF89a") and len(data) > 1000, e["video"]
+        assert all(not e["video"] for e in eps if int(e["seed"]) != 0)
+    assert {f"table_{m}_{sc}.gif" for m in ("ours", "e2e", "rma") for sc in ("speed_linear", "speed_yaw", "slope", "stairs")} \
+        <= {p.name for p in out.glob("*.gif")}
 
 
 def test_table_rows_and_columns(evaluated, ckpts):
@@ -279,3 +295,30 @@ def test_all_checks_every_experiment_before_running_any(ckpts, tmp_path):
                         f"policy={tmp_path / 'none'}", "--out", str(tmp_path / "o"), "--no-progress"])
     assert rc == 2 and str(tmp_path / "none") in err
     assert not (tmp_path / "o").exists()
+
+
+def test_operator_steers_course_trials_back_to_the_centre_line():
+    """The course trials' operator: the yaw-rate command turns the heading towards y = 0, is capped,
+    leaves vx / vy and the standing phase alone; off with --no-operator."""
+    from types import SimpleNamespace
+
+    from wbcl_jax.eval import experiments as E
+
+    op = E.Operator()
+
+    def truth(y, yaw):
+        c, s = math.cos(yaw), math.sin(yaw)
+        return SimpleNamespace(base_pos=np.array([1.0, y, 0.2]), base_rot=np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]))
+
+    cmd = np.array([0.5, 0.1, 0.0])
+    assert op(truth(0.0, 0.0), cmd)[2] == 0.0
+    assert op(truth(0.0, 0.2), cmd)[2] == pytest.approx(-0.3)  # heading left of the line's direction: turn right
+    assert op(truth(1.0, 0.0), cmd)[2] < 0 < op(truth(-1.0, 0.0), cmd)[2]  # off the line: head back to it
+    assert op(truth(0.0, 3.0), cmd)[2] == -op.max_yaw_rate
+    assert op(truth(1.0, 3.0), cmd)[2] == op.max_yaw_rate  # error -3.35 rad wraps to +2.93: the shorter way
+    np.testing.assert_array_equal(op(truth(0.3, 0.2), cmd)[:2], cmd[:2])
+    np.testing.assert_array_equal(op(truth(1.0, 0.3), np.zeros(3)), np.zeros(3))  # standing: untouched
+    from wbcl_jax.eval.__main__ import build_parser, options
+
+    assert options(build_parser().parse_args(["--no-operator"])).operator is None
+    assert options(build_parser().parse_args([])).operator == E.Operator()

@@ -299,6 +299,11 @@ def test_experiment_configs_load():
     stiff = config_lib.load(REPO / "experiments" / "flat_stiff.json").env_config()
     assert (start.commands.resample_s, start.commands.still_fraction) == (3.0, 0.15)
     assert stiff.commands.resample_s == 10.0 and start.commands.lin_x_max == stiff.commands.lin_x_max
+    # ours on rough terrain, to go on from flat_stiff_start: its follower and commands, the terrain grid
+    rough, start_cfg = (config_lib.load(REPO / "experiments" / f"{n}.json") for n in ("rough_stiff", "flat_stiff_start"))
+    assert rough.follower == "wbc" and rough.wbc == start_cfg.wbc
+    assert rough.env_config().scene == "terrain_grid" and rough.env_config().terrain_curriculum
+    assert rough.env_config().commands == start.commands
 
 
 # ---------------------------------------------------------------------------- CLI end to end

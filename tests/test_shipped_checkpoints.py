@@ -19,6 +19,7 @@ FLAT_STIFF = REPO / "checkpoints" / "flat_stiff"
 FLAT_STIFF_FT = REPO / "checkpoints" / "flat_stiff_ft"
 FLAT_STIFF_START = REPO / "checkpoints" / "flat_stiff_start"
 E2E = REPO / "checkpoints" / "e2e"
+RMA = REPO / "checkpoints" / "rma"
 
 
 @pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT, FLAT_STIFF_START], ids=lambda p: p.name)
@@ -32,26 +33,29 @@ def test_shipped_checkpoint_records_its_origin(path):
     assert pol.cfg.networks.method == "wbcl" and pol.history_length == 32
 
 
-def test_shipped_e2e_baseline_records_its_origin():
-    meta = json.loads((E2E / "meta.json").read_text())
-    assert meta["kind"] == "learner" and meta["config"]["name"] == "e2e" and meta["config"]["follower"] == "pd"
+@pytest.mark.parametrize("path", [E2E, RMA], ids=lambda p: p.name)
+def test_shipped_rl_baseline_records_its_origin(path):
+    meta = json.loads((path / "meta.json").read_text())
+    assert meta["kind"] == "learner" and meta["config"]["name"] == path.name and meta["config"]["follower"] == "pd"
     assert meta["config"]["env"]["scene"] == "terrain_grid" and meta["env_steps"] > 200_000_000
     from wbcl_jax.rl.policy import Policy
 
-    assert Policy.from_checkpoint(E2E).cfg.networks.method == "e2e"
+    assert Policy.from_checkpoint(path).cfg.networks.method == path.name
 
 
 @pytest.mark.slow
-def test_e2e_baseline_walks_on_flat_ground_with_pd():
-    """The E2E baseline (experiments/e2e.json, 211M env steps on the terrain grid), PD follower, C
-    engine, 0.5 m/s: it walks without a fall (measured: error 0.155 m/s over 2-4 s, 2.55 m in 4 s: it
-    overshoots, as checkpoints/README.md says), so the Table IV row measures a walking policy.
+@pytest.mark.parametrize("path", [E2E, RMA], ids=lambda p: p.name)
+def test_rl_baseline_walks_on_flat_ground_with_pd(path):
+    """The RL baselines (experiments/e2e.json, 211M env steps; experiments/rma.json, 230M env steps,
+    the student deployed; both on the terrain grid), PD follower, C engine, 0.5 m/s: each walks
+    without a fall (measured: error 0.155 / 0.222 m/s over 2-4 s, 2.55 / 2.73 m in 4 s: both
+    overshoot, as checkpoints/README.md says), so the Table IV rows measure walking policies.
     Built as the eval builds the method (make_controller: PD follower, the method check)."""
     from wbcl_jax.baselines import make_controller
     from wbcl_jax.deploy.interface import run_episode
     from wbcl_jax.eval import metrics
 
-    log = run_episode(make_controller("e2e", E2E), "flat", (0.5, 0.0, 0.0), 4.0, seed=0)
+    log = run_episode(make_controller(path.name, path), "flat", (0.5, 0.0, 0.0), 4.0, seed=0)
     assert not log.fell
     err = metrics.steady_state_error(log, start_s=2.0)
     assert err < 0.3, err

@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stand-time", type=float, metavar="S",
                    help="seconds of a PD stand before the controller takes over (default 0: start at the spawn)")
     p.add_argument("--realtime", action="store_true", help="pace ticks to wall time; overruns are counted, not fatal")
+    p.add_argument("--operator", action="store_true",
+                   help="an operator steers: the yaw-rate command holds the heading towards the line y = 0 "
+                        "(wbcl_jax.deploy.operator, as the eval's slope and stairs trials)")
     p.add_argument("--export", metavar="DIR",
                    help="write DIR/policy.zip and DIR/follower.zip (jax.export), then run from those files")
     p.add_argument("--export-only", action="store_true", help="with --export: write the files and exit")
@@ -116,6 +119,7 @@ def main(argv=None) -> int:
     from wbcl_jax.deploy.controllers import PolicyController, StandController
     from wbcl_jax.deploy.loop import run_episode
     from wbcl_jax.deploy.monitor import SafetyMonitor, format_report, timing_report
+    from wbcl_jax.deploy.operator import Operator
 
     spec = robot_lib.robot_spec(robot_lib.load_model("flat"))
     try:
@@ -153,7 +157,7 @@ def main(argv=None) -> int:
     monitor = SafetyMonitor(spec, control_dt=cfg.control_dt)
     log = run_episode(controller, cfg.scene, np.asarray(cfg.command), cfg.duration, seed=cfg.seed,
                       control_dt=cfg.control_dt, realtime=cfg.realtime, monitor=monitor, progress=args.progress,
-                      plant=cfg.plant_options(), noise=cfg.noise)
+                      plant=cfg.plant_options(), noise=cfg.noise, steer=Operator() if args.operator else None)
     print(format_report(log, cfg.control_dt))
     if len(log) > 1:
         v = log.base_lin_vel_body[len(log) // 2:]

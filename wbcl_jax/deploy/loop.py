@@ -263,7 +263,9 @@ def _command_fn(command) -> Callable[[float], np.ndarray]:
 def run_episode(controller: Controller, scene, command, duration: float, *, seed: int = 0,
                 control_dt: float = 0.002, init=None, realtime: bool = False, monitor=None,
                 progress: bool = False, plant: PlantOptions = PlantOptions(),
-                noise: sensors_lib.SensorNoise | None = None) -> EpisodeLog:
+                noise: sensors_lib.SensorNoise | None = None,
+                stop_when: Callable[[Truth], bool] | None = None,
+                steer: Callable[[Truth, np.ndarray], np.ndarray] | None = None) -> EpisodeLog:
     """Runs ``controller`` for ``duration`` s of simulated time; returns the ground-truth log.
 
     ``scene``: a name in ``wbcl_jax.robot.SCENES`` or an MjModel (copied). ``command``: (3,)
@@ -271,6 +273,10 @@ def run_episode(controller: Controller, scene, command, duration: float, *, seed
     a dict with ``qpos``/``qvel`` or ``xy``/``yaw``/``joint_pos``. ``seed`` drives the sensor noise.
     ``monitor``: an object with ``reset(truth)``, ``update(truth, tau)`` and ``summary()``
     (e.g. :class:`wbcl_jax.deploy.monitor.SafetyMonitor`); its summary lands in ``log.hazards``.
+    ``stop_when``: a predicate on the tick's ground truth; the episode ends after the first tick where
+    it holds (that tick is logged), e.g. a course's goal reached. ``steer``: an operator in the loop,
+    (truth, command) -> the command the controller gets this tick (e.g. holding a heading); the
+    controller itself still sees only its sensors.
     """
     if not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration: must be positive, got {duration!r}")
@@ -307,6 +313,8 @@ def run_episode(controller: Controller, scene, command, duration: float, *, seed
             tr = P.truth()
         s = s0 if i == 0 else sensors_lib.read_sensors(P.model, P.data, P.layout, noise, rng)
         cmd = cmd_fn(tr.t)
+        if steer is not None:
+            cmd = _vec(steer(tr, cmd.copy()), 3, f"steer at t={tr.t:.3f}")
         t0 = time.perf_counter()
         tau = controller(s, cmd.copy())
         dt_ctrl = time.perf_counter() - t0
@@ -327,6 +335,8 @@ def run_episode(controller: Controller, scene, command, duration: float, *, seed
             fell, fall_time = True, tr.t
             if plant.stop_on_fall:
                 break
+        if stop_when is not None and stop_when(tr):
+            break
         if realtime:
             deadline += control_dt
             now = time.perf_counter()

@@ -56,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="TOML/JSON of FollowerConfig fields (a deploy config's [follower_config] table, or a file "
                         "with one) for every whole-body follower of ours; variants' own fields win")
     p.add_argument("--seed", type=int, default=0, help="trial perturbations (spawn offset and heading)")
+    p.add_argument("--video", action="store_true",
+                   help="also write a GIF of each scenario's first trial to OUT (MuJoCo's offscreen renderer)")
+    p.add_argument("--no-operator", action="store_true",
+                   help="table: no operator steering the slope and stairs trials (the command alone)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -89,7 +93,9 @@ def options(args) -> E.EvalOptions:
     quick = {"friction_mus": (), "rom_deg": (15.0,), "rom_no_t2": False} if args.quick else {}
     return E.EvalOptions(checkpoints=parse_checkpoints(args.checkpoint), wbc_overrides=wbc_overrides(args.follower_config),
                          methods=tuple(args.methods) if args.methods else None, trials=trials, durations=durations,
-                         seed=args.seed, progress=not args.no_progress, **quick)
+                         seed=args.seed, progress=not args.no_progress,
+                         operator=None if args.no_operator else E.Operator(),
+                         video_dir=args.out if args.video else None, **quick)
 
 
 def main(argv=None) -> int:

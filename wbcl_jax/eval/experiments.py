@@ -19,12 +19,14 @@ import dataclasses
 import functools
 import math
 import pathlib
+import re
 import sys
 import time
 from typing import Any, Callable
 
 import numpy as np
 
+from wbcl_jax.deploy.operator import Operator
 from wbcl_jax.eval import metrics as M
 
 EXPERIMENTS = ("table", "friction", "rom", "followers")
@@ -68,9 +70,11 @@ class EvalOptions:
     durations: Durations = FULL
     seed: int = 0
     progress: bool = True
+    video_dir: str | None = None  # GIFs of each scenario's first trial go here (None: no videos)
     top_linear: float = 3.0  # m/s at the end of the linear command ramp (above the paper's 2.4)
     top_yaw: float = 3.2  # rad/s at the end of the yaw ramp (above the paper's 2.6)
     course_speed: float = 0.5  # m/s on the slope and the stairs (the paper's)
+    operator: Operator | None = Operator()  # steers the course trials; None: the command alone
     walk_speed: float = 1.0  # m/s in the friction, rom and followers experiments (the paper's)
     friction_mus: tuple[float, ...] = (0.5, 0.2, 0.1)
     friction_t6_off: bool = True  # the 'T6 off' row
@@ -156,6 +160,11 @@ def goal_x(scene: str) -> float:
     return float(xs[np.argmax(h >= top - 1e-3)]) + HALF_TRUNK
 
 
+def goal_reached(goal_x: float):
+    """``run_episode``'s ``stop_when`` for a course: the trunk at or past world x = goal_x."""
+    return lambda truth: bool(truth.base_pos[0] >= goal_x)
+
+
 def trial_init(seed: int, trial: int) -> dict | None:
     """Trial 0 starts at the env's spawn; the others 0-0.3 m to the side and up to 0.1 rad off heading."""
     if trial == 0:
@@ -168,21 +177,23 @@ def trial_init(seed: int, trial: int) -> dict | None:
 class Runner:
     """Runs episodes with one progress bar per experiment and keeps a record of each."""
 
-    def __init__(self, name: str, total: int, progress: bool):
+    def __init__(self, name: str, total: int, progress: bool, video_dir: str | None = None):
         from tqdm.auto import tqdm
 
         self.name = name
+        self.video_dir = pathlib.Path(video_dir) if video_dir else None
         self.bar = tqdm(total=total, desc=name, unit="episode", disable=not progress, file=sys.stderr,
                         dynamic_ncols=True)
         self.records: list[dict[str, Any]] = []
 
     def run(self, controller, scene: str, command, duration: float, *, label: str, scenario: str, seed: int = 0,
-            init=None, cfg: M.MetricConfig = M.DEFAULT, **extra):
+            init=None, cfg: M.MetricConfig = M.DEFAULT, stop_when=None, steer=None, **extra):
         from wbcl_jax.deploy.interface import run_episode
 
         self.bar.set_postfix_str(f"{label} {scenario}")
         t0 = time.perf_counter()
-        log = run_episode(controller, scene, command, duration, seed=seed, init=init)
+        log = run_episode(controller, scene, command, duration, seed=seed, init=init, stop_when=stop_when,
+                          steer=steer)
         wall = time.perf_counter() - t0
         self.bar.update(1)
         rec = {"experiment": self.name, "label": label, "scenario": scenario, "scene": scene, "seed": seed,
@@ -195,8 +206,24 @@ class Runner:
         fb = log.info.get("follower_fallback") if isinstance(log.info, dict) else None
         rec["follower_fallbacks"] = int(np.sum(fb)) if fb is not None else 0
         rec.update(extra)
+        if self.video_dir is not None and seed == 0 and len(log) > 1:
+            rec["video"] = self.save_video(log, scene, label, scenario).name
         self.records.append(rec)
         return log, rec
+
+    def save_video(self, log, scene, label: str, scenario: str, every: int = 40) -> pathlib.Path:
+        """A GIF of the episode from the log (MuJoCo's offscreen renderer, a camera tracking the
+        trunk), every ``every``-th tick: 12.5 fps from the 500 Hz loop."""
+        import mujoco
+
+        from wbcl_jax import robot, viz
+
+        model = scene if isinstance(scene, mujoco.MjModel) else robot.load_model(scene)
+        frames = viz.render_frames(model, viz.episode_qpos(log, model, every=every), width=320, height=240)
+        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{self.name}_{label}_{scenario}")
+        self.video_dir.mkdir(parents=True, exist_ok=True)
+        dt = float(np.median(np.diff(log.t)))  # the caller renders only logs of two ticks or more
+        return viz.save_video(frames, self.video_dir / f"{stem}.gif", fps=1.0 / (dt * every))
 
     def close(self):
         self.bar.close()
@@ -263,7 +290,7 @@ def run_table(opts: EvalOptions) -> Result:
         raise EvalError("table: no method can run (" + "; ".join(skipped) + ")")
     d, n = opts.durations, opts.trials
     goals = {s: goal_x(s) for s in ("slope", "stairs")}
-    runner = Runner("table", len(methods) * (2 + 2 * n), opts.progress)
+    runner = Runner("table", len(methods) * (2 + 2 * n), opts.progress, opts.video_dir)
     rows, ckpts, ramps = [], {}, {}
     try:
         for m in methods:
@@ -284,10 +311,14 @@ def run_table(opts: EvalOptions) -> Result:
                 dur = d.slope if scene == "slope" else d.stairs
                 recs = []
                 for i in range(n):
+                    # A trial ends at its goal: the course's heightfield ends at x = 9 m, which a policy
+                    # tracking 0.5 m/s would otherwise walk off (a fall) before the 20 s are up.
                     log, rec = runner.run(ctrl, scene, step_command((opts.course_speed, 0, 0), d.settle), dur,
                                           label=m, scenario=scene, seed=i, init=trial_init(opts.seed, i),
-                                          cfg=opts.metric)
+                                          cfg=opts.metric, stop_when=goal_reached(goals[scene]),
+                                          steer=opts.operator)
                     rec["success"] = float(M.success(log, goals[scene]))
+                    rec["time_to_goal_s"] = float(log.t[-1]) if rec["success"] else float("nan")
                     rec["distance_m"] = M.distance_covered(log)
                     rec["max_x_m"] = float(np.max(log.base_pos[:, 0]))
                     recs.append(rec)
@@ -317,7 +348,10 @@ def run_table(opts: EvalOptions) -> Result:
         f"from t = {d.settle} s to 90 % of {d.speed} s; the highest {opts.metric.speed_smooth_s} s-average "
         f"speed within {opts.metric.speed_tolerance:.0%} of the command, before any fall",
         f"slopes / stairs: {n} trials each at {opts.course_speed} m/s for {d.slope} / {d.stairs} s; success = trunk "
-        f"reached x >= {goals['slope']:.2f} / {goals['stairs']:.2f} m without falling",
+        f"reached x >= {goals['slope']:.2f} / {goals['stairs']:.2f} m without falling (a trial ends there; its "
+        f"hazards are counted up to the goal)" + (
+            f"; steered by the operator (heading held towards the centre line, yaw rate within "
+            f"+-{opts.operator.max_yaw_rate:g} rad/s)" if opts.operator is not None else "; not steered"),
         f"hazards: totals over the {2 * n} slope and stairs trials (per-trial means in the CSV)",
     ]
     res.plots["table_speed"] = functools.partial(_plot_ramps, ramps, opts.metric)
@@ -338,7 +372,7 @@ def run_friction(opts: EvalOptions) -> Result:
     ck = policy_checkpoint(opts)
     d = opts.durations
     variants = _variants_friction(opts)
-    runner = Runner("friction", len(variants), opts.progress)
+    runner = Runner("friction", len(variants), opts.progress, opts.video_dir)
     rows, logs = [], {}
     start = 0.5 * d.friction  # strides of the second half: steady walking
     try:
@@ -389,7 +423,7 @@ def run_rom(opts: EvalOptions) -> Result:
                 for r in opts.rom_deg]
     if opts.rom_no_t2:
         variants.append(("no T2", {"stack": T2_OFF_STACK}, None))
-    runner = Runner("rom", len(variants), opts.progress)
+    runner = Runner("rom", len(variants), opts.progress, opts.video_dir)
     rows, logs = [], {}
     start = 0.5 * d.rom
     mech = spec.joint_range[j]
@@ -432,7 +466,7 @@ def run_followers(opts: EvalOptions) -> Result:
 
     ck = policy_checkpoint(opts)
     d = opts.durations
-    runner = Runner("followers", 2, opts.progress)
+    runner = Runner("followers", 2, opts.progress, opts.video_dir)
     rows, logs = [], {}
     steady = 0.5 * d.followers
     try:
