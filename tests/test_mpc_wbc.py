@@ -17,6 +17,7 @@ import scipy.sparse as sp
 from wbcl_jax.baselines import gait as G
 from wbcl_jax.baselines import mpc as M
 from wbcl_jax.baselines import odometry as O
+from wbcl_jax.baselines import mpc_wbc as MW
 from wbcl_jax.baselines.mpc_wbc import MPCWBCConfig, MPCWBCController, _x64
 from wbcl_jax.deploy import run_episode
 from wbcl_jax.dynamics import terms_mujoco
@@ -404,6 +405,88 @@ def _solver_healthy(log, c):
     # 20 N m hazard threshold once the robot has landed
     assert np.all(info["tau_qp_max"] <= lim.max() * (1 + 1e-6))
     assert np.abs(log.tau[log.t > 0.1]).max() < 20.0
+
+
+def test_late_touchdown_bookkeeping(controller):
+    """A foot whose stance begins in the air: its lowering reference, the gait clock held while it
+    searches, the MPC's horizon without it until its next lift-off, and the terrain slope filter's
+    plane through the stance feet."""
+    c, cfg = controller, controller.config
+    # the numpy plane slope is the jnp one's
+    xy = FEET_XY
+    feet = np.concatenate([xy, (0.02 + 0.3 * xy[:, 0] + 0.1 * xy[:, 1])[:, None]], 1)
+    tri = np.array([True, False, True, False, True, False])
+    with _x64():
+        ref = np.asarray(G.ground_plane(jnp.asarray(feet), jnp.asarray(tri)))[1:]
+        np.testing.assert_allclose(MW._plane_slope(feet, tri), ref, atol=1e-12)
+        # a given (filtered) slope: the plane has it and passes through the stance feet's centroid
+        plane, _ = MW._terrain(cfg, jnp.asarray(feet), jnp.asarray(tri), 0.0, jnp.array([0.1, -0.2]))
+        cen = feet[tri].mean(0)
+        np.testing.assert_allclose(np.asarray(plane)[1:], [0.1, -0.2])
+        assert float(G.on_plane(plane, jnp.asarray(cen[:2]))) == pytest.approx(cen[2], abs=1e-12)
+        # the MPC's horizon: RF (tripod A, in stance at t = 0.4 s until its lift-off at 0.6 s)
+        # searching carries nothing for the first 0.2 s, then is planned as before
+        st = np.ones((cfg.mpc.horizon, 6), bool)
+        searching = np.zeros(6, bool)
+        searching[0] = True
+        out = np.asarray(MW.without_searching(cfg, jnp.asarray(st), 0.4, 1.0, jnp.asarray(searching)))
+        steps = np.arange(cfg.mpc.horizon) * cfg.mpc.dt
+        np.testing.assert_array_equal(out[:, 0], steps >= 0.2 - 1e-9)
+        np.testing.assert_array_equal(out[:, 1:], st[:, 1:])
+    # the gait clock waits at the end of a double-support window while a landed foot searches
+    saved = {k: getattr(c, k, None) for k in ("t_gait", "touched", "odo", "stance_t0", "stance_p0")}
+    try:
+        c.t_gait = 0.2995  # tripod B lifts off at 0.3 s (A stands from 0.27 s)
+        c.touched = np.ones(6, bool)
+        c.touched[0] = False
+        c.odo = types.SimpleNamespace(contact=np.zeros(6, bool))
+        assert c._must_wait(0.3005, None)
+        assert not c._must_wait(0.2998, None)  # no lift-off in this step
+        c.odo = types.SimpleNamespace(contact=np.array([True] + [False] * 5))
+        assert not c._must_wait(0.3005, None)  # RF senses the ground now
+        c.touched[0] = True
+        c.odo = types.SimpleNamespace(contact=np.zeros(6, bool))
+        assert not c._must_wait(0.3005, None)
+        # the lowering reference: down from where the stance began, at search_speed, to search_depth
+        c.stance_t0 = np.full(6, 1.0)
+        c.stance_p0 = np.tile([0.3, -0.3, 0.05], (6, 1))
+        r = c._search_ref(1.1)
+        np.testing.assert_allclose(r[:, 2], 0.05 - cfg.search_speed * 0.1)
+        np.testing.assert_allclose(r[:, 3], -cfg.search_speed)
+        np.testing.assert_allclose(r[:, :2], c.stance_p0[:, :2])
+        r = c._search_ref(3.0)
+        np.testing.assert_allclose(r[:, 2], 0.05 - cfg.search_depth)
+        np.testing.assert_allclose(r[:, 3], 0.0)
+    finally:
+        for k, v in saved.items():
+            setattr(c, k, v)
+    with pytest.raises(ValueError, match="lost_contact"):
+        MPCWBCConfig(lost_contact=-1.0).validate()
+
+
+def test_searching_foot_is_swing_foot(controller):
+    """In the whole-body levels a foot in its scheduled stance that has not touched down is not a
+    stance foot (no contact force, no T5) and tracks its lowering reference; once touched down it
+    stands."""
+    c = controller
+    d = _standing_data(c.model, c.spec)
+    terms = terms_mujoco(c.model, d, c.spec, refresh=False)
+    with _x64():
+        tj = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), terms)
+        search = np.concatenate([terms.foot_pos - [0.0, 0.0, 0.03], np.full((6, 1), -0.4)], 1)
+        args = dict(terms=tj, base_pos=jnp.asarray(d.qpos[:3].copy()), t_gait=0.4, k=1.0, walking=True,
+                    contact=jnp.zeros(6, bool), lift_pos=jnp.asarray(terms.foot_pos),
+                    plan_forces=jnp.zeros((c.config.mpc.horizon, 6, 3)), plan_age=0.0,
+                    cmd=jnp.array([0.3, 0.0, 0.0]), search_ref=jnp.asarray(search))
+        touched = np.ones(6, bool)
+        touched[0] = False  # RF, tripod A, in its stance phase at t_gait = 0.4
+        f = lambda tch: MW.wbc_levels(c.config, c.limits, c.srb, c.com_offset, c.nominal_xy,
+                                      touched=jnp.asarray(tch), **args)
+        _, _, stance, _, refs = f(touched)
+        np.testing.assert_array_equal(np.asarray(stance), [False, False, True, False, True, False])
+        np.testing.assert_allclose(np.asarray(refs["p_swing"])[0], search[0, :3])
+        _, _, stance, _, _ = f(np.ones(6, bool))
+        np.testing.assert_array_equal(np.asarray(stance), [True, False, True, False, True, False])
 
 
 def test_stands_for_2s(stand_log, controller):

@@ -74,10 +74,27 @@ class MPCWBCConfig:
     kp_swing: float = 900.0  # swing-foot PD [1/s^2]
     kd_swing: float = 60.0  # [1/s]
     early_touchdown: float = 0.7  # a swing foot sensing contact after this swing progress stands
+    # Late touch-down: a foot whose scheduled stance begins without contact (the blind foothold
+    # was above the ground, e.g. past a crest or down a step) is not a stance foot yet: it keeps
+    # a swing task that lowers it from where it is at search_speed, at most search_depth, until
+    # the foot senses contact. False: a scheduled stance foot is a stance foot (held by T5 even
+    # in the air).
+    late_touchdown: bool = True
+    search_speed: float = 0.4  # m/s
+    search_depth: float = 0.15  # m below the point where its stance began
+    # ... and the gait waits for it: no foot lifts off while a foot of the landing tripod is still
+    # searching (the double-support window is only 5 % of a cycle), for at most this long [s].
+    max_wait: float = 0.5
+    # s without contact after which a touched-down stance foot counts as lost and searches again
+    # from where it is (a foot that slid off or was lifted carries nothing; 0: never)
+    lost_contact: float = 0.02
+    # s, time constant of the low-pass on the terrain plane's slope that the trunk's tilt and
+    # height references follow (0: the raw plane of this tick's stance feet)
+    terrain_tau: float = 0.3
     # Blind terrain model: a plane through the stance feet. Footholds land on it and the trunk
     # height is measured from it; the trunk also tilts along it by this fraction (0: level).
     follow_terrain: bool = True
-    tilt_with_terrain: float = 1.0
+    tilt_with_terrain: float = 0.5
     force_scale: float = 50.0  # N, the follower's scaling of F in the reduced problem
 
     def validate(self) -> "MPCWBCConfig":
@@ -86,6 +103,11 @@ class MPCWBCConfig:
             raise ValueError("MPC horizon longer than a gait cycle: one foothold per foot would not cover it")
         if self.mpc.horizon * self.mpc.dt > self.gait.min_period + 1e-9:
             raise ValueError("MPC horizon longer than the shortest gait cycle (gait.min_period)")
+        if self.search_speed <= 0 or self.search_depth < 0:
+            raise ValueError("search_speed must be > 0 and search_depth >= 0")
+        for f in ("max_wait", "lost_contact", "terrain_tau"):
+            if not getattr(self, f) >= 0:
+                raise ValueError(f"{f} must be >= 0, got {getattr(self, f)!r}")
         if self.mpc_every < 1 or self.wbc_every < 1:
             raise ValueError("mpc_every and wbc_every must be >= 1")
         if self.mpc_every % self.wbc_every:
@@ -150,26 +172,48 @@ def footholds(cfg: MPCWBCConfig, nominal_xy, t_gait, k, base_pos, yaw, vel, cmd,
     return fh.at[:, 2].set(z)
 
 
+def without_searching(cfg: MPCWBCConfig, stance, t_gait, k, searching):
+    """The MPC's horizon stance (N, 6) with each searching foot (6,) out of stance until its next
+    scheduled lift-off: it carries nothing in the plan until it has touched down (then the
+    controller replans)."""
+    tau = jnp.arange(cfg.mpc.horizon) * cfg.mpc.dt
+    before_lift = tau[:, None] < k * G.next_liftoff(cfg.gait, t_gait)[None, :] - 1e-9
+    return stance & ~(searching[None, :] & before_lift)
+
+
 def mpc_step(cfg: MPCWBCConfig, srb: M.SRBParams, com_offset, nominal_xy, terms: DynamicsTerms, base_pos,
-             t_gait, k, walking, cmd) -> M.MPCResult:
-    """One MPC solve from the estimated state (trunk origin ``base_pos``, the rest from the terms)."""
+             t_gait, k, walking, cmd, touched=None, slope=None) -> M.MPCResult:
+    """One MPC solve from the estimated state (trunk origin ``base_pos``, the rest from the terms).
+    ``touched`` (6,) bool: each foot has been down since its last lift-off (None: all); a foot in
+    its scheduled stance that has not carries nothing until its next lift-off in the plan (the
+    controller replans when it touches down)."""
     R = terms.base_rot
     rpy = M.rpy_from_rot(R)
     omega_w = R @ terms.qvel[3:6]
     com = base_pos + R @ com_offset
     v_com = terms.qvel[:3] + jnp.cross(omega_w, R @ com_offset)
     x0 = jnp.concatenate([rpy, com, omega_w, v_com, jnp.array([GRAVITY], R.dtype)])
-    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], terms.qvel[:3], cmd, terms.foot_pos,
-                   G.stance(cfg.gait, t_gait, walking))
+    sched = G.stance(cfg.gait, t_gait, walking)
+    down = sched if touched is None else sched & touched
+    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], terms.qvel[:3], cmd, terms.foot_pos, down)
     stance, feet = M.horizon_feet(cfg.gait, cfg.mpc, t_gait, walking, terms.foot_pos, fh, k)
-    plane, tilt = _terrain(cfg, terms.foot_pos, G.stance(cfg.gait, t_gait, walking), rpy[2])
+    if touched is not None:
+        stance = without_searching(cfg, stance, t_gait, k, sched & ~touched)
+    plane, tilt = _terrain(cfg, terms.foot_pos, down, rpy[2], slope)
     z_des = cfg.body_height + (R @ com_offset)[2]
     return M.solve_mpc(cfg.mpc, srb, x0, cmd, z_des, feet, stance, plane, tilt)
 
 
-def _terrain(cfg: MPCWBCConfig, feet, stance, yaw):
-    """Ground plane through the stance feet and the trunk tilt along it (level when off)."""
-    plane = G.ground_plane(feet, stance)
+def _terrain(cfg: MPCWBCConfig, feet, stance, yaw, slope=None):
+    """Ground plane through the stance feet and the trunk tilt along it (level when off).
+    ``slope`` (2,): the plane's (dz/dx, dz/dy) given (the controller's low-passed estimate), the
+    plane then passes through the stance feet's centroid; None: the least-squares plane."""
+    if slope is None:
+        plane = G.ground_plane(feet, stance)
+    else:
+        w = jnp.asarray(stance, feet.dtype)
+        c = (feet * w[:, None]).sum(0) / jnp.maximum(w.sum(), 1.0)
+        plane = jnp.stack([c[2] - slope[0] * c[0] - slope[1] * c[1], slope[0], slope[1]])
     if not cfg.follow_terrain:
         plane = plane.at[1:].set(0.0)
     tilt = G.plane_tilt(plane, yaw) * cfg.tilt_with_terrain
@@ -177,13 +221,18 @@ def _terrain(cfg: MPCWBCConfig, feet, stance, yaw):
 
 
 def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nominal_xy, terms: DynamicsTerms,
-               base_pos, t_gait, k, walking, contact, lift_pos, plan_forces, plan_age, cmd):
-    """The HQP levels (reduced onto u = [qdd_j, F / force_scale]), the reduction, stance and MPC forces."""
+               base_pos, t_gait, k, walking, contact, lift_pos, plan_forces, plan_age, cmd, touched, search_ref,
+               slope=None):
+    """The HQP levels (reduced onto u = [qdd_j, F / force_scale]), the reduction, stance and MPC forces.
+    ``touched`` (6,) bool: down since the last lift-off; ``search_ref`` (6, 4): for a foot in its
+    scheduled stance that has not touched down, its lowering reference [p (3), vz]."""
     dt = terms.M.dtype
     gc = cfg.gait
     sched = G.stance(gc, t_gait, walking)
     s_sw = G.swing_progress(gc, t_gait)
-    stance = sched | (contact & (s_sw > cfg.early_touchdown))
+    stance = (sched & touched) | (contact & (s_sw > cfg.early_touchdown))
+    search = sched & ~stance  # late touch-down: still lowering onto the ground
+    down = sched & touched
     R = terms.base_rot
     rpy = M.rpy_from_rot(R)
     omega_b = terms.qvel[3:6]
@@ -201,7 +250,7 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
     alpha_ff = jnp.linalg.solve(Iw, tq)
     # PD on the reference (height, roll/pitch, commanded velocity and yaw rate)
     v_cmd = Rz[:, :2] @ cmd[:2]
-    plane, tilt = _terrain(cfg, terms.foot_pos, sched, rpy[2])
+    plane, tilt = _terrain(cfg, terms.foot_pos, down, rpy[2], slope)
     h_ref = cfg.body_height + G.on_plane(plane, base_pos[:2])
     a_lin = a_ff + jnp.array([cfg.kd_vel * (v_cmd[0] - v[0]), cfg.kd_vel * (v_cmd[1] - v[1]),
                               cfg.kp_height * (h_ref - base_pos[2]) - cfg.kd_height * v[2]], dt)
@@ -210,10 +259,14 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
                                     cfg.kd_yaw * (cmd[2] - omega_w[2])], dt)
     a_base = jnp.concatenate([a_lin, R.T @ alpha_w])
     # swing feet: trajectory from the lift-off point to the Raibert foothold
-    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], v, cmd, terms.foot_pos, sched)
+    fh = footholds(cfg, nominal_xy, t_gait, k, base_pos, rpy[2], v, cmd, terms.foot_pos, down)
     side = jnp.sign(nominal_xy[:, 1])  # +1 left legs, -1 right legs (trunk frame)
     lateral = jnp.einsum("ij,fj->fi", Rz, jnp.stack([jnp.zeros(6, dt), side * gc.swing_out, jnp.zeros(6, dt)], -1))
     p_ref, v_ref, a_ref = G.swing_trajectory(lift_pos, fh, s_sw, k * gc.swing_time, gc.step_height, lateral)
+    sr = search[:, None]
+    p_ref = jnp.where(sr, search_ref[:, :3], p_ref)
+    v_ref = jnp.where(sr, jnp.zeros((6, 3), dt).at[:, 2].set(search_ref[:, 3]), v_ref)
+    a_ref = jnp.where(sr, 0.0, a_ref)
     v_foot = (terms.J @ terms.qvel).reshape(6, 3)
     a_sw = a_ref + cfg.kp_swing * (p_ref - terms.foot_pos) + cfg.kd_swing * (v_ref - v_foot)
     # tasks in x = [qdd, F, tau], then reduced onto u = [qdd_j, F / force_scale]
@@ -236,11 +289,12 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
 
 def wbc_tick(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nominal_xy, q_hold,
              terms: DynamicsTerms, base_pos, t_gait, k, walking, contact, lift_pos, plan_forces, plan_age, cmd,
-             warm) -> TickOut:
+             touched, search_ref, slope, warm) -> TickOut:
     """One whole-body control step (pure): task references from the gait and the plan, HQP, torques."""
     dt = terms.M.dtype
     levels, red, stance, F, refs = wbc_levels(cfg, lim, srb, com_offset, nominal_xy, terms, base_pos, t_gait, k,
-                                              walking, contact, lift_pos, plan_forces, plan_age, cmd)
+                                              walking, contact, lift_pos, plan_forces, plan_age, cmd, touched,
+                                              search_ref, slope)
     res = hqp.solve(levels, warm_start=warm)
     x = red.x0 + red.N @ res.x
     ok = (res.status != hqp.STATUS_NUMERICAL) & jnp.all(jnp.isfinite(x))
@@ -252,6 +306,26 @@ def wbc_tick(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, nom
     its = jnp.concatenate([res.iterations, res.final_iterations[None]]).astype(jnp.int32)
     return TickOut(tau=tau, x=x, stance=stance, f_ref=F.reshape(-1), status=res.status, iterations=its, warm=new_warm,
                    p_swing=refs["p_swing"], a_swing=refs["a_swing"], a_base=refs["a_base"])
+
+
+def _plane_slope(feet: np.ndarray, stance: np.ndarray, reg: float = 1e-3) -> np.ndarray:
+    """numpy twin of ``gait.ground_plane``'s (dz/dx, dz/dy)."""
+    w = stance.astype(float)
+    X = np.stack([np.ones(6), feet[:, 0], feet[:, 1]], -1)
+    A = (X * w[:, None]).T @ X + np.diag([1e-9, reg, reg])
+    return np.linalg.solve(A, (X * w[:, None]).T @ feet[:, 2])[1:]
+
+
+def _stance_np(gc: G.GaitConfig, t_gait) -> np.ndarray:
+    """numpy twin of ``gait.stance`` while walking."""
+    return np.mod(t_gait / gc.period - G.LEG_OFFSET, 1.0) >= 1.0 - gc.duty
+
+
+def _swing_progress(gc: G.GaitConfig, t_gait) -> np.ndarray:
+    """numpy twin of ``gait.swing_progress`` for the controller's per-tick bookkeeping."""
+    phi = np.mod(t_gait / gc.period - G.LEG_OFFSET, 1.0)
+    sw = 1.0 - gc.duty
+    return np.where(phi < sw, phi / sw, 1.0)
 
 
 _CACHE = CompiledCache(maxsize=4)
@@ -301,7 +375,26 @@ class MPCWBCController:
     def _tick_args(self, tj, base_pos, t, contact, cmd_j, warm):
         return (self.srb, self.com_offset, self.nominal_xy, self.q_hold, tj, base_pos, self.t_gait, self.k,
                 self.walking, jnp.asarray(contact), jnp.asarray(self.lift_pos), self.plan.forces,
-                t - self.plan_t, cmd_j, warm)
+                t - self.plan_t, cmd_j, jnp.asarray(self.touched), jnp.asarray(self._search_ref(t)),
+                jnp.asarray(self.slope), warm)
+
+    def _must_wait(self, t_next, sensors) -> bool:
+        """True when moving the gait clock to t_next would lift a foot off while a foot in its
+        scheduled stance has not touched down yet."""
+        gc = self.config.gait
+        now, nxt = _stance_np(gc, self.t_gait), _stance_np(gc, t_next)
+        searching = now & ~(self.touched | np.asarray(self.odo.contact, bool))
+        return bool((now & ~nxt).any() and searching.any())
+
+    def _search_ref(self, t) -> np.ndarray:
+        """(6, 4) [p, vz] lowering references: from where each foot's stance began, down at
+        search_speed to search_depth (used only for feet still searching)."""
+        c = self.config
+        depth = np.minimum(c.search_speed * np.maximum(t - self.stance_t0, 0.0), c.search_depth)
+        p = self.stance_p0.copy()
+        p[:, 2] -= depth
+        vz = np.where(depth < c.search_depth, -c.search_speed, 0.0)
+        return np.concatenate([p, vz[:, None]], 1)
 
     @property
     def control_dt(self) -> float:
@@ -330,6 +423,12 @@ class MPCWBCController:
         self.warm = self._warm0
         self.prev_sched = np.ones(6, bool)
         self.lift_pos = None
+        self.touched = np.ones(6, bool)  # down since the last lift-off (late touch-down)
+        self.waited = 0.0  # s the gait clock has been held for a searching foot
+        self.slope = None  # low-passed (dz/dx, dz/dy) of the plane through the stance feet
+        self.stance_t0 = np.zeros(6)  # when each foot's scheduled stance began, and where
+        self.stance_p0 = np.zeros((6, 3))
+        self.t_contact = np.full(6, float(sensors.t))  # last tick each foot sensed contact
         self.hold = None  # (tau, q, qd, qdd, t) of the last WBC solve, for the ticks in between
         self.info = {"mpc_solves": 0, "mpc_iterations": [], "mpc_converged": [], "hqp_status": [],
                      "hqp_iterations": [], "tau_qp_max": [],
@@ -348,7 +447,11 @@ class MPCWBCController:
         terms = terms_mujoco(self.model, self.data, self.spec, refresh=False)
         moving = np.abs(cmd).max() > c.stand_speed and t - self.t_reset >= c.settle_time
         if self.walking:  # advance the nominal gait clock at the cycle's current rate
-            self.t_gait += (t - self.t_last) / self.k
+            t_next = self.t_gait + (t - self.t_last) / self.k
+            if c.late_touchdown and self.waited < c.max_wait and self._must_wait(t_next, sensors):
+                self.waited += t - self.t_last  # a landing foot still searches: hold the clock
+            else:
+                self.t_gait, self.waited = t_next, 0.0
         if moving and not self.walking:
             # start the cycle at the double-support window before tripod B lifts off
             self.walking, self.t_gait = True, G.start_time(c.gait)
@@ -368,18 +471,39 @@ class MPCWBCController:
                 self.lift_pos = terms.foot_pos.copy()
             lifted = self.prev_sched & ~sched
             self.lift_pos[lifted] = terms.foot_pos[lifted]
+            landing = ~self.prev_sched & sched
+            self.stance_t0[landing] = t
+            self.stance_p0[landing] = terms.foot_pos[landing]
+            self.touched[lifted] = False
+            contact = np.asarray(self.odo.contact, bool)
+            self.t_contact[contact] = t
+            if c.lost_contact > 0 and self.walking:
+                lost = sched & self.touched & ~landing & (t - self.t_contact > c.lost_contact)
+                self.touched[lost] = False
+                self.stance_t0[lost] = t
+                self.stance_p0[lost] = terms.foot_pos[lost]
+            self.touched |= contact & (sched | (_swing_progress(c.gait, t_gait) > c.early_touchdown))
+            if not c.late_touchdown:
+                self.touched[:] = True
             self.prev_sched = sched
             tj = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), terms)
             base_pos = jnp.asarray(self.odo.pos, jnp.float64)
             cmd_j = jnp.asarray(cmd if self.walking else np.zeros(3), jnp.float64)
+            down = sched & self.touched
+            raw = _plane_slope(terms.foot_pos, down)
+            if self.slope is None or c.terrain_tau <= 0:
+                self.slope = raw
+            else:
+                self.slope = self.slope + (raw - self.slope) * min(1.0, (t - self.t_slope) / c.terrain_tau)
+            self.t_slope = t
             replan = (self.plan is None or self.ticks % c.mpc_every == 0
-                      or not np.array_equal(sched, self.plan_stance))
+                      or not np.array_equal(down, self.plan_stance))
             if replan:
                 res = self._mpc(self.srb, self.com_offset, self.nominal_xy, tj, base_pos, t_gait, self.k,
-                                self.walking, cmd_j)
+                                self.walking, cmd_j, jnp.asarray(self.touched), jnp.asarray(self.slope))
                 self.plan = res
                 self.plan_t = t
-                self.plan_stance = sched
+                self.plan_stance = down
                 self.info["mpc_solves"] += 1
                 self.info["mpc_iterations"].append(int(res.qp.iterations))
                 self.info["mpc_converged"].append(bool(res.qp.converged))
