@@ -440,13 +440,13 @@ def test_late_touchdown_bookkeeping(controller):
         c.touched = np.ones(6, bool)
         c.touched[0] = False
         c.odo = types.SimpleNamespace(contact=np.zeros(6, bool))
-        assert c._must_wait(0.3005, None)
-        assert not c._must_wait(0.2998, None)  # no lift-off in this step
+        assert c._must_wait(0.3005)
+        assert not c._must_wait(0.2998)  # no lift-off in this step
         c.odo = types.SimpleNamespace(contact=np.array([True] + [False] * 5))
-        assert not c._must_wait(0.3005, None)  # RF senses the ground now
+        assert not c._must_wait(0.3005)  # RF senses the ground now
         c.touched[0] = True
         c.odo = types.SimpleNamespace(contact=np.zeros(6, bool))
-        assert not c._must_wait(0.3005, None)
+        assert not c._must_wait(0.3005)
         # the lowering reference: down from where the stance began, at search_speed, to search_depth
         c.stance_t0 = np.full(6, 1.0)
         c.stance_p0 = np.tile([0.3, -0.3, 0.05], (6, 1))

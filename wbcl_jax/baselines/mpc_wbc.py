@@ -378,7 +378,7 @@ class MPCWBCController:
                 t - self.plan_t, cmd_j, jnp.asarray(self.touched), jnp.asarray(self._search_ref(t)),
                 jnp.asarray(self.slope), warm)
 
-    def _must_wait(self, t_next, sensors) -> bool:
+    def _must_wait(self, t_next) -> bool:
         """True when moving the gait clock to t_next would lift a foot off while a foot in its
         scheduled stance has not touched down yet."""
         gc = self.config.gait
@@ -426,6 +426,7 @@ class MPCWBCController:
         self.touched = np.ones(6, bool)  # down since the last lift-off (late touch-down)
         self.waited = 0.0  # s the gait clock has been held for a searching foot
         self.slope = None  # low-passed (dz/dx, dz/dy) of the plane through the stance feet
+        self.t_slope = self.t_reset
         self.stance_t0 = np.zeros(6)  # when each foot's scheduled stance began, and where
         self.stance_p0 = np.zeros((6, 3))
         self.t_contact = np.full(6, float(sensors.t))  # last tick each foot sensed contact
@@ -448,7 +449,7 @@ class MPCWBCController:
         moving = np.abs(cmd).max() > c.stand_speed and t - self.t_reset >= c.settle_time
         if self.walking:  # advance the nominal gait clock at the cycle's current rate
             t_next = self.t_gait + (t - self.t_last) / self.k
-            if c.late_touchdown and self.waited < c.max_wait and self._must_wait(t_next, sensors):
+            if c.late_touchdown and self.waited < c.max_wait and self._must_wait(t_next):
                 self.waited += t - self.t_last  # a landing foot still searches: hold the clock
             else:
                 self.t_gait, self.waited = t_next, 0.0
