@@ -84,7 +84,7 @@ class MPCWBCConfig:
     search_depth: float = 0.15  # m below the point where its stance began
     # ... and the gait waits for it: no foot lifts off while a foot of the landing tripod is still
     # searching (the double-support window is only 5 % of a cycle), for at most this long [s].
-    max_wait: float = 0.5
+    max_wait: float = 0.1
     # s without contact after which a touched-down stance foot counts as lost and searches again
     # from where it is (a foot that slid off or was lifted carries nothing; 0: never)
     lost_contact: float = 0.02
@@ -94,8 +94,10 @@ class MPCWBCConfig:
     # Blind terrain model: a plane through the stance feet. Footholds land on it and the trunk
     # height is measured from it; the trunk also tilts along it by this fraction (0: level).
     follow_terrain: bool = True
-    tilt_with_terrain: float = 0.5
+    tilt_with_terrain: float = 0.7
     force_scale: float = 50.0  # N, the follower's scaling of F in the reduced problem
+    # rad, T2 keeps each joint this far inside its range (the hazard counter fires within 0.01 rad)
+    joint_margin: float = 0.02
 
     def validate(self) -> "MPCWBCConfig":
         self.gait.validate()
@@ -105,7 +107,7 @@ class MPCWBCConfig:
             raise ValueError("MPC horizon longer than the shortest gait cycle (gait.min_period)")
         if self.search_speed <= 0 or self.search_depth < 0:
             raise ValueError("search_speed must be > 0 and search_depth >= 0")
-        for f in ("max_wait", "lost_contact", "terrain_tau"):
+        for f in ("max_wait", "lost_contact", "terrain_tau", "joint_margin"):
             if not getattr(self, f) >= 0:
                 raise ValueError(f"{f} must be >= 0, got {getattr(self, f)!r}")
         if self.mpc_every < 1 or self.wbc_every < 1:
@@ -155,7 +157,7 @@ def limits_for(cfg: MPCWBCConfig, spec) -> T.Limits:
     # the follower's period is the whole-body solve's (T2's one-period velocity bound and horizon)
     fc = dataclasses.replace(cfg.follower, fixed_friction=cfg.friction,
                              control_dt=cfg.control_dt * cfg.wbc_every).validate(spec)
-    rng = joint_limits(fc, spec)
+    rng = joint_limits(fc, spec) + np.array([cfg.joint_margin, -cfg.joint_margin])
     coeffs = tm.bound_coeffs(tm.get_soil("hard"), spec.foot_radius, fc.slip_max, fz_cap=cfg.mpc.fz_max)
     return T.Limits(q_min=rng[:, 0], q_max=rng[:, 1], qd_max=velocity_limits(fc, spec), tau_max=torque_limits(fc, spec),
                     horizon=fc.horizon, control_dt=fc.control_dt, use_velocity_limit=fc.use_velocity_limit,
