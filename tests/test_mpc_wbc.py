@@ -21,6 +21,7 @@ from wbcl_jax.baselines import mpc_wbc as MW
 from wbcl_jax.baselines.mpc_wbc import MPCWBCConfig, MPCWBCController, _x64
 from wbcl_jax.deploy import run_episode
 from wbcl_jax.dynamics import terms_mujoco
+from wbcl_jax.envs.config import SafetyConfig
 from wbcl_jax.robot import load_model, robot_spec
 
 GC = G.GaitConfig()
@@ -462,6 +463,11 @@ def test_late_touchdown_bookkeeping(controller):
             setattr(c, k, v)
     with pytest.raises(ValueError, match="lost_contact"):
         MPCWBCConfig(lost_contact=-1.0).validate()
+    # T2 keeps the joints joint_margin inside their mechanical ranges
+    mech = np.asarray(c.spec.joint_range, float)
+    np.testing.assert_allclose(np.asarray(c.limits.q_min), mech[:, 0] + cfg.joint_margin)
+    np.testing.assert_allclose(np.asarray(c.limits.q_max), mech[:, 1] - cfg.joint_margin)
+    assert cfg.joint_margin > SafetyConfig().limit_margin  # outside the collision counter's band
 
 
 def test_searching_foot_is_swing_foot(controller):
