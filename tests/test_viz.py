@@ -125,6 +125,24 @@ def test_episode_qpos_layout(flat_model):
     np.testing.assert_allclose(qpos[1, spec.qpos_adr], spec.default_pose + 10e-3)
 
 
+def test_save_episode_video_paces_the_log(flat_model, tmp_path, monkeypatch):
+    """A log rendered every 10th tick of 2 ms: two frames at 50 fps; a one-tick log is refused."""
+    spec = robot_lib.robot_spec(flat_model)
+    T = 20
+    log = types.SimpleNamespace(t=np.arange(T) * 0.002, base_pos=np.tile([0.0, 0.0, 0.18], (T, 1)),
+                                base_quat=np.tile([1.0, 0, 0, 0], (T, 1)), q=np.tile(spec.default_pose, (T, 1)))
+    seen = {}
+    real = viz.save_video
+    monkeypatch.setattr(viz, "save_video", lambda frames, path, fps: seen.update(n=len(frames), fps=fps)
+                        or real(frames, path, fps))
+    out = viz.save_episode_video(log, flat_model, tmp_path / "ep.gif", every=10, width=64, height=48)
+    assert out.exists() and out.stat().st_size > 0
+    assert seen["n"] == 2 and seen["fps"] == pytest.approx(50.0)
+    one = types.SimpleNamespace(**{k: v[:1] for k, v in vars(log).items()})
+    with pytest.raises(ValueError, match="two ticks"):
+        viz.save_episode_video(one, flat_model, tmp_path / "one.gif")
+
+
 def test_training_curves_and_timeseries_write_pngs(tmp_path):
     from PIL import Image
 

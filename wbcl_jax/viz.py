@@ -336,6 +336,17 @@ def episode_qpos(log, model: mujoco.MjModel, *, every: int = 1) -> np.ndarray:
     return qpos
 
 
+def save_episode_video(log, model: mujoco.MjModel, path, *, every: int = 40, width: int = 320,
+                       height: int = 240) -> pathlib.Path:
+    """Renders a deployment log (every ``every``-th tick, a camera tracking the trunk) and writes it
+    to ``path`` (.gif / .mp4) at the log's own pace: 12.5 fps for a 500 Hz log at every = 40."""
+    if len(log.t) < 2:
+        raise ValueError("save_episode_video: the log needs two ticks or more")
+    frames = render_frames(model, episode_qpos(log, model, every=every), width=width, height=height)
+    dt = float(np.median(np.diff(log.t)))
+    return save_video(frames, path, fps=1.0 / (dt * every))
+
+
 # ------------------------------------------------------------------------------------------ plots
 
 def _figure_class():
@@ -471,6 +482,6 @@ def plot_timeseries(t, panels: Mapping[str, Any], *, labels: Mapping[str, Sequen
 
 __all__ = [
     "render_frames", "tracking_camera", "save_video", "show_video", "have_ffmpeg", "Rollout", "rollout",
-    "rollout_qpos", "episode_qpos", "zero_act_fn", "random_act_fn", "policy_act_fn", "load_metrics",
+    "rollout_qpos", "episode_qpos", "save_episode_video", "zero_act_fn", "random_act_fn", "policy_act_fn", "load_metrics",
     "plot_training_curves", "plot_timeseries", "save_figure", "DEFAULT_CURVES",
 ]

@@ -11,6 +11,4 @@ ctrl = policy_controller(Policy.from_checkpoint("checkpoints/flat_pd"), "pd", "f
 log = run_episode(ctrl, "flat", (0.5, 0.0, 0.0), 5.0, seed=0)
 print("fell", log.fell, "sse", metrics.steady_state_error(log, start_s=2.5))
 m = robot.load_model("flat")
-q = viz.episode_qpos(log, m, every=40)  # 12.5 fps from 500 Hz ticks
-frames = viz.render_frames(m, q, width=320, height=240)
-print(viz.save_video(frames, "docs/media/flat_pd_walk_0p5.gif", fps=12.5))
+print(viz.save_episode_video(log, m, "docs/media/flat_pd_walk_0p5.gif", every=40, width=320, height=240))  # 12.5 fps

@@ -14,6 +14,4 @@ log = run_episode(ctrl, "slope", step_command((0.5, 0.0, 0.0), 0.5), 20.0, seed=
                   stop_when=goal_reached(goal_x("slope")))
 print("fell", log.fell, "end", log.t[-1], "x", log.base_pos[-1, 0])
 m = robot.load_model("slope")
-q = viz.episode_qpos(log, m, every=80)  # 6.25 fps from 500 Hz ticks
-frames = viz.render_frames(m, q, width=256, height=192)
-print(viz.save_video(frames, "docs/media/rma_slope_steered.gif", fps=6.25))
+print(viz.save_episode_video(log, m, "docs/media/rma_slope_steered.gif", every=80, width=256, height=192))  # 6.25 fps

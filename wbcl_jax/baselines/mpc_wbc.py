@@ -232,9 +232,9 @@ def wbc_levels(cfg: MPCWBCConfig, lim: T.Limits, srb: M.SRBParams, com_offset, n
     gc = cfg.gait
     sched = G.stance(gc, t_gait, walking)
     s_sw = G.swing_progress(gc, t_gait)
-    stance = (sched & touched) | (contact & (s_sw > cfg.early_touchdown))
-    search = sched & ~stance  # late touch-down: still lowering onto the ground
     down = sched & touched
+    stance = down | (contact & (s_sw > cfg.early_touchdown))
+    search = sched & ~stance  # late touch-down: still lowering onto the ground
     R = terms.base_rot
     rpy = M.rpy_from_rot(R)
     omega_b = terms.qvel[3:6]
@@ -318,15 +318,18 @@ def _plane_slope(feet: np.ndarray, stance: np.ndarray, reg: float = 1e-3) -> np.
     return np.linalg.solve(A, (X * w[:, None]).T @ feet[:, 2])[1:]
 
 
+# numpy twins of gait.leg_phase / stance (while walking) / swing_progress for the controller's
+# per-tick bookkeeping (no jnp dispatch on the 500 Hz path)
+def _leg_phase_np(gc: G.GaitConfig, t_gait) -> np.ndarray:
+    return np.mod(t_gait / gc.period - G.LEG_OFFSET, 1.0)
+
+
 def _stance_np(gc: G.GaitConfig, t_gait) -> np.ndarray:
-    """numpy twin of ``gait.stance`` while walking."""
-    return np.mod(t_gait / gc.period - G.LEG_OFFSET, 1.0) >= 1.0 - gc.duty
+    return _leg_phase_np(gc, t_gait) >= 1.0 - gc.duty
 
 
 def _swing_progress(gc: G.GaitConfig, t_gait) -> np.ndarray:
-    """numpy twin of ``gait.swing_progress`` for the controller's per-tick bookkeeping."""
-    phi = np.mod(t_gait / gc.period - G.LEG_OFFSET, 1.0)
-    sw = 1.0 - gc.duty
+    phi, sw = _leg_phase_np(gc, t_gait), 1.0 - gc.duty
     return np.where(phi < sw, phi / sw, 1.0)
 
 
@@ -477,17 +480,16 @@ class MPCWBCController:
             landing = ~self.prev_sched & sched
             self.stance_t0[landing] = t
             self.stance_p0[landing] = terms.foot_pos[landing]
-            self.touched[lifted] = False
-            contact = np.asarray(self.odo.contact, bool)
-            self.t_contact[contact] = t
-            if c.lost_contact > 0 and self.walking:
-                lost = sched & self.touched & ~landing & (t - self.t_contact > c.lost_contact)
-                self.touched[lost] = False
-                self.stance_t0[lost] = t
-                self.stance_p0[lost] = terms.foot_pos[lost]
-            self.touched |= contact & (sched | (_swing_progress(c.gait, t_gait) > c.early_touchdown))
-            if not c.late_touchdown:
-                self.touched[:] = True
+            if c.late_touchdown:  # else every scheduled stance foot counts as down (touched stays True)
+                self.touched[lifted] = False
+                contact = np.asarray(self.odo.contact, bool)
+                self.t_contact[contact] = t
+                if c.lost_contact > 0 and self.walking:
+                    lost = sched & self.touched & ~landing & (t - self.t_contact > c.lost_contact)
+                    self.touched[lost] = False
+                    self.stance_t0[lost] = t
+                    self.stance_p0[lost] = terms.foot_pos[lost]
+                self.touched |= contact & (sched | (_swing_progress(c.gait, t_gait) > c.early_touchdown))
             self.prev_sched = sched
             tj = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), terms)
             base_pos = jnp.asarray(self.odo.pos, jnp.float64)

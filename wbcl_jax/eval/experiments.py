@@ -219,11 +219,8 @@ class Runner:
         from wbcl_jax import robot, viz
 
         model = scene if isinstance(scene, mujoco.MjModel) else robot.load_model(scene)
-        frames = viz.render_frames(model, viz.episode_qpos(log, model, every=every), width=320, height=240)
         stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{self.name}_{label}_{scenario}")
-        self.video_dir.mkdir(parents=True, exist_ok=True)
-        dt = float(np.median(np.diff(log.t)))  # the caller renders only logs of two ticks or more
-        return viz.save_video(frames, self.video_dir / f"{stem}.gif", fps=1.0 / (dt * every))
+        return viz.save_episode_video(log, model, self.video_dir / f"{stem}.gif", every=every)
 
     def close(self):
         self.bar.close()
