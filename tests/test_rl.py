@@ -258,6 +258,42 @@ def test_learner_checkpoint_and_init_from(trainer, tiny_cfg, after_one, step, tm
     np.testing.assert_allclose(kept.env_state.info["cmd_progress"], 0.8)
 
 
+def test_terrain_levels_travel_with_the_learner(tmp_path, capsys):
+    """A run moved between machines keeps its terrain curriculum: the tile counts a checkpoint's meta
+    records put the fresh envs back on the same tiles (exactly for the same env count), and counts
+    for another grid are refused with a warning, the envs then starting at the initial levels."""
+    from wbcl_jax.envs import terrain
+    from wbcl_jax.rl.train import Trainer
+
+    cfg = config_lib.from_dict({**TINY, "num_envs": 6,
+                                "env": {**TINY["env"], "scene": "terrain_grid", "terrain_curriculum": True}})
+    tr = Trainer(cfg)
+    state = tr.init(shard=False)
+    L, T = tr.env.terrain.grid_levels, tr.env.terrain.grid_types
+    init_counts = np.asarray(tr.terrain_counts(state))
+    assert init_counts.shape == (L, T) and init_counts.sum() == 6
+    assert not init_counts[cfg.env_config().max_init_level + 1:].any()  # initial levels only
+    counts = np.zeros((L, T), np.int64)
+    counts[7, 0], counts[8, T - 1], counts[5, 1 % T] = 3, 2, 1  # a run far up the curriculum
+    learner = tr.learner_state(state)
+    moved = tr.from_learner(learner, terrain_counts=counts.tolist())
+    np.testing.assert_array_equal(tr.terrain_counts(moved), counts)
+    info = moved.env_state.info
+    centres = jax.vmap(lambda lv, ty: terrain.tile_center(tr.env.terrain, lv, ty))(
+        info["terrain_level"], info["terrain_type"])
+    np.testing.assert_allclose(moved.env_state.pipeline_state.qpos[:, :2], centres, atol=1e-5)  # spawned there
+    # another env count: sampled in proportion, still only on those tiles
+    cfg12 = config_lib.from_dict({**cfg.to_dict(), "num_envs": 12})
+    more = Trainer(cfg12).from_learner(learner, terrain_counts=counts.tolist())
+    c12 = np.asarray(tr.terrain_counts(more))
+    assert c12.sum() == 12 and not c12[counts == 0].any()
+    # another grid: a warning, and the initial levels
+    capsys.readouterr()
+    other = tr.from_learner(learner, terrain_counts=[[1, 2], [3, 0]])
+    assert "do not fit this grid" in capsys.readouterr().err
+    np.testing.assert_array_equal(tr.terrain_counts(other), init_counts)
+
+
 # ---------------------------------------------------------------------------- config
 def test_config_unknown_key_is_an_error(tmp_path):
     bad = dict(TINY, ppo={"learning_rat": 1e-3})

@@ -175,6 +175,15 @@ class HexapodEnv(Env):
             level = ttype = jnp.zeros((), jnp.int32)
         return self._reset(k_ep, level, ttype, jnp.zeros(()), jnp.ones(()))
 
+    def reset_on_tile(self, rng: jax.Array, level: jax.Array, ttype: jax.Array) -> State:
+        """``reset`` on a given curriculum tile (level, type): how a run moved between machines
+        keeps its terrain curriculum (``Trainer.from_learner``). Off the terrain grid, ``reset``."""
+        if not self.use_curriculum:
+            return self.reset(rng)
+        _, _, k_ep = jax.random.split(rng, 3)
+        return self._reset(k_ep, jnp.asarray(level, jnp.int32), jnp.asarray(ttype, jnp.int32),
+                           jnp.zeros(()), jnp.ones(()))
+
     def _reset(self, rng, level, ttype, cmd_progress, penalty_scale, data: mjx.Data | None = None) -> State:
         """A new episode. With ``data`` (the auto-reset path) its arrays are reused and only the state
         variables are overwritten: every derived quantity is recomputed by the next ``mjx.step``, and the

@@ -341,11 +341,51 @@ class Trainer:
         """
         return state.replace(env_state=None, ep_return=None, ep_length=None)
 
-    def from_learner(self, learner: TrainState, seed: int | None = None) -> TrainState:
+    def terrain_counts(self, state: TrainState) -> list[list[int]] | None:
+        """Envs per terrain-curriculum tile (levels x types) in ``state``, None off the terrain grid.
+
+        The part of the terrain curriculum a learner checkpoint keeps (in its meta): the per-env
+        state does not travel, and without it every chunk of a run moved between machines would
+        start again at the initial levels (up to ``max_init_level``).
+        """
+        if not self.env.use_curriculum or state.env_state is None:
+            return None
+        info = jax.device_get({k: state.env_state.info[k] for k in ("terrain_level", "terrain_type")})
+        counts = np.zeros((self.env.terrain.grid_levels, self.env.terrain.grid_types), np.int64)
+        np.add.at(counts, (np.asarray(info["terrain_level"]).ravel(), np.asarray(info["terrain_type"]).ravel()), 1)
+        return counts.tolist()
+
+    def _envs_on_tiles(self, counts, k_env, seed: int) -> Any | None:
+        """Fresh envs spread over the tiles as ``counts`` says (exactly when the env count is the
+        same, sampled in proportion otherwise); None, with a warning, if ``counts`` is for another grid."""
+        counts = np.asarray(counts, np.int64)
+        L, T = self.env.terrain.grid_levels, self.env.terrain.grid_types
+        if counts.shape != (L, T) or counts.min() < 0 or counts.sum() == 0:
+            print(f"terrain curriculum: the checkpoint's tile counts {list(counts.shape)} do not fit this "
+                  f"grid ({L} levels x {T} types); envs start at the initial levels", file=sys.stderr)
+            return None
+        E = self.cfg.num_envs
+        gen = np.random.default_rng(seed)
+        flat = counts.ravel()
+        if flat.sum() == E:
+            tiles = gen.permutation(np.repeat(np.arange(flat.size), flat))
+        else:
+            tiles = gen.choice(flat.size, size=E, p=flat / flat.sum())
+        level, ttype = jnp.asarray(tiles // T, jnp.int32), jnp.asarray(tiles % T, jnp.int32)
+        return jax.jit(jax.vmap(self.env.reset_on_tile))(jax.random.split(k_env, E), level, ttype)
+
+    def from_learner(self, learner: TrainState, seed: int | None = None, terrain_counts=None) -> TrainState:
         """A full state: ``learner``'s parameters, optimisers, normaliser, curricula, RNG and
-        iteration with freshly reset envs (set to the learner's curriculum values)."""
+        iteration with freshly reset envs (set to the learner's curriculum values), spread over the
+        terrain grid's tiles as ``terrain_counts`` (``terrain_counts()`` of the run it came from) says."""
         fresh = self.init(seed=seed, shard=False)
-        env_state = self.env.set_curriculum(fresh.env_state, **learner.curriculum)
+        env_state = fresh.env_state
+        if terrain_counts is not None and self.env.use_curriculum:
+            seed = self.cfg.seed if seed is None else seed
+            k_env = jax.random.split(jax.random.PRNGKey(seed), 3)[2]  # init's env key
+            on_tiles = self._envs_on_tiles(terrain_counts, k_env, seed)
+            env_state = env_state if on_tiles is None else on_tiles
+        env_state = self.env.set_curriculum(env_state, **learner.curriculum)
         state = learner.replace(env_state=env_state, ep_return=fresh.ep_return, ep_length=fresh.ep_length)
         return self.shard(_tree_asarray(state))
 
@@ -359,6 +399,11 @@ def restart_commands(learner: TrainState, curriculum) -> TrainState:
     cur = dict(learner.curriculum)
     cur["cmd_progress"] = jnp.asarray(curriculum.cmd_start, jnp.float32)
     return learner.replace(curriculum=cur)
+
+
+def _mean_level(counts) -> float:
+    c = np.asarray(counts, np.float64)
+    return float((c.sum(1) * np.arange(c.shape[0])).sum() / max(c.sum(), 1))
 
 
 def host_metrics(metrics) -> dict[str, float]:
@@ -423,8 +468,11 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
         learner, meta = checkpoint.restore(src, learner_t, allow_extra=True)
         if fresh_commands:
             learner = restart_commands(learner, cfg.curriculum)
-        state = trainer.from_learner(learner)
-        resumed_from = f"{src} (learner; fresh envs{'; commands from cmd_start' if fresh_commands else ''})"
+        counts = meta.get("terrain_counts")  # absent in checkpoints written before 2026-12-22
+        state = trainer.from_learner(learner, terrain_counts=counts)
+        carried = trainer.terrain_counts(state) if counts is not None else None
+        resumed_from = (f"{src} (learner; fresh envs{'; commands from cmd_start' if fresh_commands else ''}"
+                        + (f"; terrain levels carried, mean {_mean_level(carried):.2f}" if carried else "") + ")")
         last = src
     else:
         if resume:
@@ -451,9 +499,13 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
                    f"({cfg.num_envs} envs x {cfg.unroll_length} steps = {cfg.steps_per_iteration} env steps/it, "
                    f"{total} iterations, follower {cfg.follower!r})")
 
+    def save_meta(i):
+        m = {**meta_base, "env_steps": env_steps(i)}
+        counts = trainer.terrain_counts(state)
+        return m if counts is None else {**m, "terrain_counts": counts}
+
     def save(i):
-        return checkpoint.save(ckpt_dir, state, i, keep=cfg.keep_checkpoints,
-                               meta={**meta_base, "env_steps": env_steps(i)})
+        return checkpoint.save(ckpt_dir, state, i, keep=cfg.keep_checkpoints, meta=save_meta(i))
 
     chunk_stopped = False
     saved_at = it
@@ -487,7 +539,7 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
     learner_path = None
     if learner_out is not None:
         learner_path = checkpoint.save(learner_out, trainer.learner_state(state), it, keep=1,
-                                       meta={**meta_base, "env_steps": env_steps(it), "kind": "learner"})
+                                       meta={**save_meta(it), "kind": "learner"})
     status = {"iteration": it, "total_iterations": total, "env_steps": env_steps(it),
               "finished": it >= total, "chunk_stopped": chunk_stopped, "checkpoint": str(path),
               "resumed_from": resumed_from, "learner_checkpoint": str(learner_path) if learner_path else None,
