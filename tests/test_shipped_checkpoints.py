@@ -18,14 +18,16 @@ FLAT_WBC_FT = REPO / "checkpoints" / "flat_wbc_ft"
 FLAT_STIFF = REPO / "checkpoints" / "flat_stiff"
 FLAT_STIFF_FT = REPO / "checkpoints" / "flat_stiff_ft"
 FLAT_STIFF_START = REPO / "checkpoints" / "flat_stiff_start"
+ROUGH_AIR = REPO / "checkpoints" / "rough_air"
 E2E = REPO / "checkpoints" / "e2e"
 RMA = REPO / "checkpoints" / "rma"
 
 
-@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT, FLAT_STIFF_START], ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT, FLAT_STIFF_START, ROUGH_AIR], ids=lambda p: p.name)
 def test_shipped_checkpoint_records_its_origin(path):
     meta = json.loads((path / "meta.json").read_text())
-    assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd", "flat_stiff", "flat_stiff_start")
+    assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd", "flat_stiff", "flat_stiff_start",
+                                                                          "rough_stiff_air")
     assert meta["env_steps"] > 50_000_000 and meta["git_revision"]
     from wbcl_jax.rl.policy import Policy
 
@@ -130,6 +132,19 @@ def test_flat_stiff_start_sets_off_at_half_a_metre_per_second_with_its_training_
     assert err < 0.15, err
     vx = _mean_vx(log, start_s=3.0)
     assert 0.4 < vx < 0.65, vx
+    _assert_no_torque_hazard(h)
+
+
+@pytest.mark.slow
+def test_rough_air_sets_off_from_a_standing_zero_command():
+    """rough_air (experiments/rough_stiff_air.json on the GPU from flat_stiff_start: terrain grid,
+    feet air-time reward; an intermediate of that run): 0.5 s standing at a zero command, then
+    0.5 m/s under the deployment follower (20 N m cap). It sets off, which flat_stiff_start does not
+    (it stands: error 0.50), but overshoots: 0.75 m/s, error 0.26 (README of checkpoints/)."""
+    log, h = _deploy_flat_stiff(ROUGH_AIR, lambda t: (0.0 if t < 0.5 else 0.5, 0.0, 0.0), duration=5.5)
+    assert not log.fell
+    assert log.base_pos[-1, 0] - log.base_pos[np.searchsorted(log.t, 0.5), 0] > 2.0  # standing: ~0.1 m
+    assert 0.35 < _mean_vx(log, start_s=3.0) < 1.0
     _assert_no_torque_hazard(h)
 
 
