@@ -7,6 +7,7 @@ uses the same config, so ``get_trainer``'s per-process cache hands it the same c
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import pathlib
 
 import jax
@@ -278,6 +279,14 @@ def test_terrain_levels_travel_with_the_learner(tmp_path, capsys):
     learner = tr.learner_state(state)
     moved = tr.from_learner(learner, terrain_counts=counts.tolist())
     np.testing.assert_array_equal(tr.terrain_counts(moved), counts)
+    # through a learner checkpoint's meta, as `train --init-from` starts (run's own helpers)
+    from wbcl_jax.rl.train import checkpoint_meta, start_from_learner
+
+    path = checkpoint.save(tmp_path / "learner", learner, 0, meta=checkpoint_meta(tr, moved, {"kind": "learner"}))
+    assert checkpoint.read_meta(path)["terrain_counts"] == counts.tolist()
+    again, _, text, _ = start_from_learner(tr, path)
+    np.testing.assert_array_equal(tr.terrain_counts(again), counts)
+    assert "terrain levels carried, mean 7.00" in text
     info = moved.env_state.info
     centres = jax.vmap(lambda lv, ty: terrain.tile_center(tr.env.terrain, lv, ty))(
         info["terrain_level"], info["terrain_type"])
@@ -340,6 +349,11 @@ def test_experiment_configs_load():
     assert rough.follower == "wbc" and rough.wbc == start_cfg.wbc
     assert rough.env_config().scene == "terrain_grid" and rough.env_config().terrain_curriculum
     assert rough.env_config().commands == start.commands
+    # rough_stiff_air (checkpoints/rough_air): the same plus the feet air-time term, nothing else
+    air = config_lib.load(REPO / "experiments" / "rough_stiff_air.json")
+    assert air.env_config().reward_weights["feet_air_time"] == 2.0 > rough.env_config().reward_weights["feet_air_time"]
+    assert replace(air.env_config(), reward_weights=rough.env_config().reward_weights) == rough.env_config()
+    assert air.wbc == rough.wbc and air.ppo == rough.ppo and air.curriculum == rough.curriculum
 
 
 # ---------------------------------------------------------------------------- CLI end to end

@@ -401,6 +401,30 @@ def restart_commands(learner: TrainState, curriculum) -> TrainState:
     return learner.replace(curriculum=cur)
 
 
+def checkpoint_meta(trainer: Trainer, state: TrainState, base: dict) -> dict:
+    """``base`` plus what of the per-env state a checkpoint's meta keeps: the terrain tile counts."""
+    counts = trainer.terrain_counts(state)
+    return base if counts is None else {**base, "terrain_counts": counts}
+
+
+def start_from_learner(trainer: Trainer, init_from, fresh_commands: bool = False):
+    """``run``'s ``init_from`` start: the learner part of checkpoint ``init_from`` (full or learner-only)
+    with fresh envs, on the terrain tiles its meta records. Returns (state, meta, description, path)."""
+    from wbcl_jax.rl import checkpoint
+    from wbcl_jax.rl.policy import resolve
+
+    src = resolve(init_from)
+    learner, meta = checkpoint.restore(src, trainer.learner_state(trainer.abstract_state()), allow_extra=True)
+    if fresh_commands:
+        learner = restart_commands(learner, trainer.cfg.curriculum)
+    counts = meta.get("terrain_counts")  # absent in checkpoints written before 2026-12-22
+    state = trainer.from_learner(learner, terrain_counts=counts)
+    carried = trainer.terrain_counts(state) if counts is not None else None
+    text = (f"{src} (learner; fresh envs{'; commands from cmd_start' if fresh_commands else ''}"
+            + (f"; terrain levels carried, mean {_mean_level(carried):.2f}" if carried else "") + ")")
+    return state, meta, text, src
+
+
 def _mean_level(counts) -> float:
     c = np.asarray(counts, np.float64)
     return float((c.sum(1) * np.arange(c.shape[0])).sum() / max(c.sum(), 1))
@@ -461,19 +485,7 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
         if fresh_commands:
             print(f"--fresh-commands: ignored, resuming {last} exactly", file=sys.stderr)
     elif init_from is not None:
-        from wbcl_jax.rl.policy import resolve
-
-        src = resolve(init_from)
-        learner_t = trainer.learner_state(trainer.abstract_state())
-        learner, meta = checkpoint.restore(src, learner_t, allow_extra=True)
-        if fresh_commands:
-            learner = restart_commands(learner, cfg.curriculum)
-        counts = meta.get("terrain_counts")  # absent in checkpoints written before 2026-12-22
-        state = trainer.from_learner(learner, terrain_counts=counts)
-        carried = trainer.terrain_counts(state) if counts is not None else None
-        resumed_from = (f"{src} (learner; fresh envs{'; commands from cmd_start' if fresh_commands else ''}"
-                        + (f"; terrain levels carried, mean {_mean_level(carried):.2f}" if carried else "") + ")")
-        last = src
+        state, meta, resumed_from, last = start_from_learner(trainer, init_from, fresh_commands)
     else:
         if resume:
             print(f"--resume: no checkpoint in {ckpt_dir}; starting fresh", file=sys.stderr)
@@ -500,9 +512,7 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
                    f"{total} iterations, follower {cfg.follower!r})")
 
     def save_meta(i):
-        m = {**meta_base, "env_steps": env_steps(i)}
-        counts = trainer.terrain_counts(state)
-        return m if counts is None else {**m, "terrain_counts": counts}
+        return checkpoint_meta(trainer, state, {**meta_base, "env_steps": env_steps(i)})
 
     def save(i):
         return checkpoint.save(ckpt_dir, state, i, keep=cfg.keep_checkpoints, meta=save_meta(i))
