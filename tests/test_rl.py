@@ -291,11 +291,10 @@ def test_terrain_levels_travel_with_the_learner(tmp_path, capsys):
     centres = jax.vmap(lambda lv, ty: terrain.tile_center(tr.env.terrain, lv, ty))(
         info["terrain_level"], info["terrain_type"])
     np.testing.assert_allclose(moved.env_state.pipeline_state.qpos[:, :2], centres, atol=1e-5)  # spawned there
-    # another env count: sampled in proportion, still only on those tiles
-    cfg12 = config_lib.from_dict({**cfg.to_dict(), "num_envs": 12})
-    more = Trainer(cfg12).from_learner(learner, terrain_counts=counts.tolist())
-    c12 = np.asarray(tr.terrain_counts(more))
-    assert c12.sum() == 12 and not c12[counts == 0].any()
+    # counts from another env count (here twice as many): sampled in proportion, only on those tiles
+    other_e = tr.from_learner(learner, terrain_counts=(2 * counts).tolist())
+    c6 = np.asarray(tr.terrain_counts(other_e))
+    assert c6.sum() == 6 and not c6[counts == 0].any()
     # another grid: a warning, and the initial levels
     capsys.readouterr()
     other = tr.from_learner(learner, terrain_counts=[[1, 2], [3, 0]])
