@@ -299,6 +299,8 @@ def test_terrain_levels_travel_with_the_learner(tmp_path, capsys):
     capsys.readouterr()
     other = tr.from_learner(learner, terrain_counts=[[1, 2], [3, 0]])
     assert "do not fit this grid" in capsys.readouterr().err
+    tr.from_learner(learner, terrain_counts=[[1, 2], [3]])  # ragged (a damaged meta): the same
+    assert "do not fit this grid" in capsys.readouterr().err
     np.testing.assert_array_equal(tr.terrain_counts(other), init_counts)
 
 

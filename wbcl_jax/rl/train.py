@@ -358,8 +358,11 @@ class Trainer:
     def _envs_on_tiles(self, counts, k_env, seed: int) -> Any | None:
         """Fresh envs spread over the tiles as ``counts`` says (exactly when the env count is the
         same, sampled in proportion otherwise); None, with a warning, if ``counts`` is for another grid."""
-        counts = np.asarray(counts, np.int64)
         L, T = self.env.terrain.grid_levels, self.env.terrain.grid_types
+        try:
+            counts = np.asarray(counts, np.int64)
+        except (TypeError, ValueError):  # a hand-edited or damaged meta.json
+            counts = np.zeros((0,), np.int64)
         if counts.shape != (L, T) or counts.min() < 0 or counts.sum() == 0:
             print(f"terrain curriculum: the checkpoint's tile counts {list(counts.shape)} do not fit this "
                   f"grid ({L} levels x {T} types); envs start at the initial levels", file=sys.stderr)
