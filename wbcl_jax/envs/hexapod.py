@@ -167,22 +167,20 @@ class HexapodEnv(Env):
 
     # ------------------------------------------------------------------ reset
     def reset(self, rng: jax.Array) -> State:
-        k_level, k_type, k_ep = jax.random.split(rng, 3)
-        if self.use_curriculum:
-            level = jax.random.randint(k_level, (), 0, self.cfg.max_init_level + 1)
-            ttype = jax.random.randint(k_type, (), 0, self.terrain.grid_types)
-        else:
-            level = ttype = jnp.zeros((), jnp.int32)
-        return self._reset(k_ep, level, ttype, jnp.zeros(()), jnp.ones(()))
+        k_level, k_type, _ = jax.random.split(rng, 3)
+        level = jax.random.randint(k_level, (), 0, self.cfg.max_init_level + 1)
+        ttype = jax.random.randint(k_type, (), 0, max(self.terrain.grid_types, 1))
+        return self.reset_on_tile(rng, level, ttype)
 
     def reset_on_tile(self, rng: jax.Array, level: jax.Array, ttype: jax.Array) -> State:
         """``reset`` on a given curriculum tile (level, type): how a run moved between machines
-        keeps its terrain curriculum (``Trainer.from_learner``). Off the terrain grid, ``reset``."""
-        if not self.use_curriculum:
-            return self.reset(rng)
+        keeps its terrain curriculum (``Trainer.from_learner``). Off the terrain grid, tile (0, 0)."""
         _, _, k_ep = jax.random.split(rng, 3)
-        return self._reset(k_ep, jnp.asarray(level, jnp.int32), jnp.asarray(ttype, jnp.int32),
-                           jnp.zeros(()), jnp.ones(()))
+        if self.use_curriculum:
+            level, ttype = jnp.asarray(level, jnp.int32), jnp.asarray(ttype, jnp.int32)
+        else:
+            level = ttype = jnp.zeros((), jnp.int32)
+        return self._reset(k_ep, level, ttype, jnp.zeros(()), jnp.ones(()))
 
     def _reset(self, rng, level, ttype, cmd_progress, penalty_scale, data: mjx.Data | None = None) -> State:
         """A new episode. With ``data`` (the auto-reset path) its arrays are reused and only the state
