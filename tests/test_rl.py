@@ -355,6 +355,11 @@ def test_experiment_configs_load():
     assert air.env_config().reward_weights["feet_air_time"] == 2.0 > rough.env_config().reward_weights["feet_air_time"]
     assert replace(air.env_config(), reward_weights=rough.env_config().reward_weights) == rough.env_config()
     assert air.wbc == rough.wbc and air.ppo == rough.ppo and air.curriculum == rough.curriculum
+    # rough_stiff_air_est (checkpoints/rough_air_est): the same with the command hidden from pi_e, its velocity x10
+    est = config_lib.load(REPO / "experiments" / "rough_stiff_air_est.json")
+    assert not est.networks.estimator_sees_command and air.networks.estimator_sees_command
+    assert est.estimator.velocity_coef == 10 * air.estimator.velocity_coef
+    assert replace(est, name=air.name, networks=air.networks, estimator=air.estimator) == air
 
 
 # ---------------------------------------------------------------------------- CLI end to end

@@ -19,11 +19,13 @@ FLAT_STIFF = REPO / "checkpoints" / "flat_stiff"
 FLAT_STIFF_FT = REPO / "checkpoints" / "flat_stiff_ft"
 FLAT_STIFF_START = REPO / "checkpoints" / "flat_stiff_start"
 ROUGH_AIR = REPO / "checkpoints" / "rough_air"
+ROUGH_AIR_EST = REPO / "checkpoints" / "rough_air_est"
 E2E = REPO / "checkpoints" / "e2e"
 RMA = REPO / "checkpoints" / "rma"
 
 
-@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT, FLAT_STIFF_START, ROUGH_AIR], ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT, FLAT_STIFF_START, ROUGH_AIR,
+                                  ROUGH_AIR_EST], ids=lambda p: p.name)
 def test_shipped_checkpoint_records_its_origin(path):
     meta = json.loads((path / "meta.json").read_text())
     assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd", "flat_stiff", "flat_stiff_start",
@@ -145,6 +147,46 @@ def test_rough_air_sets_off_from_a_standing_zero_command():
     assert not log.fell
     assert log.base_pos[-1, 0] - log.base_pos[np.searchsorted(log.t, 0.5), 0] > 2.0  # standing: ~0.1 m
     assert 0.35 < _mean_vx(log, start_s=3.0) < 1.0
+    _assert_no_torque_hazard(h)
+
+
+def test_rough_air_est_was_trained_as_its_config_says_and_its_estimator_ignores_the_command():
+    """rough_air_est: rough_air continued with rough_stiff_air.json --set networks.estimator_sees_command=false
+    --set estimator.velocity_coef=10, which is experiments/rough_stiff_air_est.json; its pi_e reads no command."""
+    from wbcl_jax.envs.hexapod import OBS_COMMAND
+    from wbcl_jax.rl import config as config_lib
+    from wbcl_jax.rl.policy import Policy
+
+    meta = json.loads((ROUGH_AIR_EST / "meta.json").read_text())
+    cfg = config_lib.load(REPO / "experiments" / "rough_stiff_air_est.json")
+    # log_every and keep_checkpoints: benchmarks/device_train_chunk.sh's bookkeeping options
+    shipped = config_lib.from_dict({**meta["config"], "name": cfg.name, "log_every": cfg.log_every,
+                                    "keep_checkpoints": cfg.keep_checkpoints})
+    assert shipped == cfg
+    pol = Policy.from_checkpoint(ROUGH_AIR_EST)
+    assert not pol.cfg.networks.estimator_sees_command
+    hist = np.random.default_rng(0).normal(size=(pol.history_length + 1, 64)).astype(np.float32)
+    moved = hist.copy()
+    moved[:, OBS_COMMAND] += 1.0
+    np.testing.assert_array_equal(np.asarray(pol.estimate({"history": hist})), np.asarray(pol.estimate({"history": moved})))
+    # ... while rough_air's, trained reading it, moves with it
+    old = Policy.from_checkpoint(ROUGH_AIR)
+    assert np.abs(np.asarray(old.estimate({"history": hist})) - np.asarray(old.estimate({"history": moved})))[0] > 1e-3
+
+
+@pytest.mark.slow
+def test_rough_air_est_sets_off_from_a_standing_zero_command_and_tracks_near_it():
+    """rough_air_est (rough_air + 476 GPU iterations with the command hidden from its estimator): 0.5 s
+    standing at a zero command, then 0.5 m/s under the deployment follower (20 N m cap). It sets off
+    and walks near the command (measured at XLA's default optimisation: 0.61 m/s; rough_air: 0.75)."""
+    from wbcl_jax.eval import metrics
+
+    log, h = _deploy_flat_stiff(ROUGH_AIR_EST, lambda t: (0.0 if t < 0.5 else 0.5, 0.0, 0.0), duration=5.5)
+    assert not log.fell
+    assert log.base_pos[-1, 0] - log.base_pos[np.searchsorted(log.t, 0.5), 0] > 2.0  # standing: ~0.1 m
+    vx = _mean_vx(log, start_s=3.0)
+    assert 0.4 < vx < 0.7, vx
+    assert metrics.steady_state_error(log, start_s=3.0) < 0.2
     _assert_no_torque_hazard(h)
 
 

@@ -45,6 +45,7 @@ def mjx_model(mj_model: mujoco.MjModel) -> mjx.Model:
 
 
 OBS_SIZE = 64
+OBS_COMMAND = slice(7, 10)  # the command's columns in o_t
 PRIV_SIZE = 76
 EST_SIZE = 10
 METRIC_KEYS = (
@@ -440,4 +441,4 @@ def make_env(config: EnvConfig | None = None, follower: Any = None, **kw) -> Hex
     return HexapodEnv(config or EnvConfig(), follower=follower, **kw)
 
 
-__all__ = ["HexapodEnv", "make_env", "EnvConfig", "OBS_SIZE", "PRIV_SIZE", "EST_SIZE"]
+__all__ = ["HexapodEnv", "make_env", "EnvConfig", "OBS_SIZE", "OBS_COMMAND", "PRIV_SIZE", "EST_SIZE"]

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from brax.training import distribution
 from brax.training.acme import running_statistics
 
-from wbcl_jax.envs.hexapod import EST_SIZE, OBS_SIZE, PRIV_SIZE
+from wbcl_jax.envs.hexapod import EST_SIZE, OBS_COMMAND, OBS_SIZE, PRIV_SIZE
 
 CRITIC_SIZE = OBS_SIZE + PRIV_SIZE + EST_SIZE
 ACTION_SIZE = 18
@@ -113,6 +113,11 @@ class NetworkConfig:
     # Smaller than Brax's implicit ~0.69 because jerky exploration is what Table II's joint-motion
     # and jerk penalties punish hardest.
     init_std: float = 0.5
+    # Whether pi_e sees the command columns of its history. The command is not a measurement: an
+    # estimator that reads it pulls e_hat towards the command, and a policy that tracks e_hat then
+    # overshoots (docs/design.md). True keeps the checkpoints trained before this option loadable as
+    # they were; new configs set False.
+    estimator_sees_command: bool = True
 
     def __post_init__(self):
         if self.method not in ("wbcl", "rma", "e2e"):
@@ -214,7 +219,10 @@ class Networks:
         return self.sigma.apply(student_params, hist)
 
     def estimate_raw(self, norm, estimator_params, obs):
-        return self.pi_e.apply(estimator_params, normalize_obs(norm, obs, "history"))
+        hist = normalize_obs(norm, obs, "history")
+        if not self.cfg.estimator_sees_command:
+            hist = hist.at[..., OBS_COMMAND].set(0.0)  # the normalised mean command, whatever was commanded
+        return self.pi_e.apply(estimator_params, hist)
 
     def body(self, norm, policy_params, obs, z, e_hat):
         parts = [normalize_obs(norm, obs, "state")]
