@@ -358,6 +358,10 @@ def test_experiment_configs_load():
     # rough_stiff_air_est (checkpoints/rough_air_est): the same with the command hidden from pi_e, its velocity x10
     est = config_lib.load(REPO / "experiments" / "rough_stiff_air_est.json")
     assert not est.networks.estimator_sees_command and air.networks.estimator_sees_command
+    # the configs behind shipped checkpoints pin what they were trained with; new ones hide the command
+    for n in ("flat", "flat_pd", "flat_stiff", "flat_stiff_start", "e2e", "rma"):
+        assert config_lib.load(REPO / "experiments" / f"{n}.json").networks.estimator_sees_command, n
+    assert not config_lib.load(REPO / "experiments" / "cpu_small.json").networks.estimator_sees_command
     assert est.estimator.velocity_coef == 10 * air.estimator.velocity_coef
     assert replace(est, name=air.name, networks=air.networks, estimator=air.estimator) == air
 

@@ -35,6 +35,9 @@ def test_shipped_checkpoint_records_its_origin(path):
 
     pol = Policy.from_checkpoint(path)
     assert pol.cfg.networks.method == "wbcl" and pol.history_length == 32
+    # trained before the option existed (no key in meta): loaded as trained, the estimator reading the command
+    assert ("estimator_sees_command" in meta["config"]["networks"]) == (path == ROUGH_AIR_EST)
+    assert pol.cfg.networks.estimator_sees_command == (path != ROUGH_AIR_EST)
 
 
 @pytest.mark.parametrize("path", [E2E, RMA], ids=lambda p: p.name)

@@ -115,9 +115,9 @@ class NetworkConfig:
     init_std: float = 0.5
     # Whether pi_e sees the command columns of its history. The command is not a measurement: an
     # estimator that reads it pulls e_hat towards the command, and a policy that tracks e_hat then
-    # overshoots (docs/design.md). True keeps the checkpoints trained before this option loadable as
-    # they were; new configs set False.
-    estimator_sees_command: bool = True
+    # overshoots (docs/design.md). Checkpoints from before this option load with True
+    # (``LEGACY_NETWORK_DEFAULTS``), as they were trained.
+    estimator_sees_command: bool = False
 
     def __post_init__(self):
         if self.method not in ("wbcl", "rma", "e2e"):
@@ -135,6 +135,10 @@ class NetworkConfig:
         # The estimator is trained for every method (the WBC follower needs contacts and friction at
         # deployment); only 'wbcl' feeds e_hat to the policy.
         return self.method == "wbcl"
+
+
+# Fields a checkpoint's config may lack, with the value it was trained with (the default changed since).
+LEGACY_NETWORK_DEFAULTS = {"estimator_sees_command": True}
 
 
 class _NormalStd(distribution.NormalDistribution):

@@ -54,6 +54,16 @@ def split_estimate(e_hat):
     return {"velocity": e_hat[..., :3], "contact": e_hat[..., 3:3 + N_CONTACTS], "friction": e_hat[..., -1]}
 
 
+def _with_legacy_defaults(config: dict) -> dict:
+    """A checkpoint's config with the network fields it predates set as it was trained."""
+    from wbcl_jax.rl.networks import LEGACY_NETWORK_DEFAULTS
+
+    nets = dict(config.get("networks") or {})
+    for k, v in LEGACY_NETWORK_DEFAULTS.items():
+        nets.setdefault(k, v)
+    return {**config, "networks": nets}
+
+
 class Policy:
     def __init__(self, cfg: config_lib.TrainConfig, params: dict, normalizer, meta: dict | None = None):
         self.cfg = cfg
@@ -68,7 +78,7 @@ class Policy:
         path = resolve(path)
         leaves, meta = checkpoint.restore_leaves(path)
         try:
-            cfg = config_lib.from_dict(meta["config"], where=f"{path}/meta.json config")
+            cfg = config_lib.from_dict(_with_legacy_defaults(meta["config"]), where=f"{path}/meta.json config")
         except (KeyError, ValueError) as e:
             raise checkpoint.CheckpointError(f"{path}: incompatible checkpoint: its config does not load ({e})") from e
         nets = Networks(cfg.networks)
