@@ -118,6 +118,38 @@ def test_plant_contact_is_stable(spec, plant_dt):
     assert creep.max() < 5e-3
 
 
+def _creep_on_the_ramp(options: PlantOptions) -> np.ndarray:
+    """Feet's slide [m] from 1 s to 3 s of a joint-PD stand on the slope scene's 20 deg ramp (x = 2 m)."""
+    m = Plant("slope", options).model
+    s = robot_lib.robot_spec(m)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0) if m.nkey else mujoco.mj_resetData(m, d)
+    q0 = d.qpos[s.qpos_adr].copy()
+    th = np.deg2rad(20.0)
+    d.qpos[0], d.qpos[2] = 2.0, d.qpos[2] + np.tan(th) + 0.02
+    d.qpos[3:7] = [np.cos(-th / 2), 0.0, np.sin(-th / 2), 0.0]  # pitched nose-up with the ramp
+    sites = [m.site(f"{leg}_foot").id for leg in robot_lib.LEGS]
+    feet = []
+    for k in range(3000):
+        d.ctrl[:] = np.clip(200.0 * (q0 - d.qpos[s.qpos_adr]) - 2.0 * d.qvel[s.dof_adr], -33.5, 33.5)
+        mujoco.mj_step(m, d)
+        if k in (999, 2999):
+            feet.append(np.array([d.site_xpos[i][:2] for i in sites]))
+    assert d.qpos[2] > 0.4  # still standing on the ramp
+    return np.linalg.norm(feet[1] - feet[0], axis=-1)
+
+
+def test_plant_noslip_removes_the_friction_creep_on_the_slope():
+    """MuJoCo's soft friction lets loaded feet creep inside their friction cone (tan 20 deg = 0.36 < mu 1):
+    ~3.5 cm in 2 s standing still, which the 4 cm slip hazard counts. noslip_iterations removes it."""
+    default = _creep_on_the_ramp(PlantOptions())
+    assert default.min() > 0.02, default
+    noslip = _creep_on_the_ramp(PlantOptions(noslip_iterations=10))
+    assert noslip.max() < 2e-3, noslip
+    with pytest.raises(ValueError, match="noslip_iterations"):
+        PlantOptions(noslip_iterations=-1)
+
+
 def test_stand_time_hands_over_a_standing_robot(spec):
     """PlantOptions.stand_time: the controller's first tick sees the robot standing on loaded feet at
     t = 0 (a robot after its stand-up routine); without it, the spawn with every foot in the air."""
@@ -522,6 +554,7 @@ def test_example_configs_load(spec):
     ({"command": [0.5, 0.0]}, "'command'"),
     ({"policy_dt": 0.015}, "'policy_dt'"),
     ({"plant_dt": 0.0015}, "'plant_dt'"),
+    ({"plant_noslip_iterations": -1}, "'plant_noslip_iterations'"),
     ({"friction_range": [0.5, 0.1]}, "'friction_range'"),
     ({"contact_source": "vision"}, "'contact_source'"),
     ({"stand_time": -0.5}, "'stand_time'"),

@@ -322,3 +322,27 @@ def test_operator_steers_course_trials_back_to_the_centre_line():
 
     assert options(build_parser().parse_args(["--no-operator"])).operator is None
     assert options(build_parser().parse_args([])).operator == E.Operator()
+
+
+def test_plant_noslip_option_reaches_every_episode(monkeypatch):
+    """--plant-noslip N: the eval's episodes run on a plant with MuJoCo's noslip iterations (no creep)."""
+    from wbcl_jax.deploy import interface
+    from wbcl_jax.deploy.controllers import StandController
+    from wbcl_jax.eval import experiments as E
+    from wbcl_jax.eval.__main__ import build_parser, options
+
+    assert options(build_parser().parse_args([])).plant() is None
+    opts = options(build_parser().parse_args(["--plant-noslip", "10"]))
+    assert opts.plant().noslip_iterations == 10
+    with pytest.raises(E.EvalError, match="--plant-noslip"):
+        options(build_parser().parse_args(["--plant-noslip", "-1"]))
+    seen, real = [], interface.run_episode
+
+    def spy(*a, **kw):
+        seen.append(kw.get("plant"))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(interface, "run_episode", spy)
+    runner = E.Runner("t", 1, False, None, opts.plant())
+    runner.run(StandController(), "flat", np.zeros(3), 0.02, label="stand", scenario="s")
+    assert seen == [opts.plant()] and len(runner.records) == 1

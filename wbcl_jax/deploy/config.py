@@ -53,6 +53,7 @@ class DeployConfig:
     policy_dt: float | None = None  # policy period [s]; None: the rate the policy was trained at (50 Hz)
     plant_dt: float = 0.001  # MuJoCo step of the plant [s]; see loop.py for why 1 ms
     plant_iterations: int | None = None  # plant constraint-solver iterations; None keeps the MJCF's
+    plant_noslip_iterations: int | None = None  # plant's noslip iterations (no friction creep); None: the MJCF's 0
     follower: str = "wbc"  # 'wbc' (the paper's deployment stack) or 'pd' (the policy's training PD gains)
     follower_config: FollowerConfig = DEPLOYMENT_CONFIG
     # Stance for the follower: the estimator's contact probabilities, the foot pressure sensors, or
@@ -77,6 +78,7 @@ class DeployConfig:
         from wbcl_jax.deploy.loop import PlantOptions
 
         return PlantOptions(plant_dt=self.plant_dt, iterations=self.plant_iterations,
+                            noslip_iterations=self.plant_noslip_iterations,
                             fall_tilt_deg=self.fall_tilt_deg, stop_on_fall=self.stop_on_fall,
                             stand_time=self.stand_time)
 
@@ -113,6 +115,10 @@ def _validate(c: DeployConfig):
         _err("stand_time", f"must be a number of seconds >= 0, got {c.stand_time!r}")
     if c.plant_iterations is not None and (not isinstance(c.plant_iterations, int) or c.plant_iterations < 1):
         _err("plant_iterations", f"must be an integer >= 1, got {c.plant_iterations!r}")
+    if c.plant_noslip_iterations is not None and (not isinstance(c.plant_noslip_iterations, int)
+                                                  or isinstance(c.plant_noslip_iterations, bool)
+                                                  or c.plant_noslip_iterations < 0):
+        _err("plant_noslip_iterations", f"must be an integer >= 0, got {c.plant_noslip_iterations!r}")
     if c.follower not in FOLLOWERS:
         _err("follower", f"must be one of {FOLLOWERS}, got {c.follower!r}")
     if c.contact_source not in CONTACT_SOURCES:

@@ -50,6 +50,10 @@ _INIT_KEYS = ("qpos", "qvel", "xy", "yaw", "joint_pos")
 class PlantOptions:
     plant_dt: float = 0.001  # s, MuJoCo step of the plant
     iterations: int | None = None  # constraint-solver iterations; None keeps the MJCF's
+    # MuJoCo's noslip post-solve iterations; None keeps the MJCF's (0). The soft friction of MuJoCo's
+    # default solver lets a loaded foot creep inside its friction cone (7 cm in 4 s standing on the
+    # 20 deg ramp), which the slip hazard counts; noslip removes the creep (docs/deploy.md).
+    noslip_iterations: int | None = None
     fall_tilt_deg: float = 60.0
     fall_clearance: float = 0.0  # m of trunk-box clearance above the terrain below which it fell
     stop_on_fall: bool = True
@@ -64,6 +68,8 @@ class PlantOptions:
             raise ValueError(f"plant_dt: must be positive, got {self.plant_dt!r}")
         if self.iterations is not None and self.iterations < 1:
             raise ValueError(f"iterations: must be >= 1, got {self.iterations!r}")
+        if self.noslip_iterations is not None and self.noslip_iterations < 0:
+            raise ValueError(f"noslip_iterations: must be >= 0, got {self.noslip_iterations!r}")
         if not (math.isfinite(self.stand_time) and self.stand_time >= 0):
             raise ValueError(f"stand_time: must be >= 0 seconds, got {self.stand_time!r}")
         if not 0 < self.fall_tilt_deg <= 180:
@@ -102,6 +108,8 @@ class Plant:
         model.opt.timestep = options.plant_dt
         if options.iterations is not None:
             model.opt.iterations = options.iterations
+        if options.noslip_iterations is not None:
+            model.opt.noslip_iterations = options.noslip_iterations
         self.model = model
         self.options = options
         self.spec = robot_lib.robot_spec(model)

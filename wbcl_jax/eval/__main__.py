@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="TOML/JSON of FollowerConfig fields (a deploy config's [follower_config] table, or a file "
                         "with one) for every whole-body follower of ours; variants' own fields win")
     p.add_argument("--seed", type=int, default=0, help="trial perturbations (spawn offset and heading)")
+    p.add_argument("--plant-noslip", type=int, default=None, metavar="N",
+                   help="MuJoCo noslip_iterations in the plant (default: the MJCF's 0, whose soft friction lets "
+                        "loaded feet creep on the slope; docs/deploy.md)")
     p.add_argument("--video", action="store_true",
                    help="also write a GIF of each scenario's first trial to OUT (MuJoCo's offscreen renderer)")
     p.add_argument("--no-operator", action="store_true",
@@ -84,6 +87,8 @@ def options(args) -> E.EvalOptions:
     trials = args.trials if args.trials is not None else (1 if args.quick else 10)
     if trials < 1:
         raise E.EvalError(f"--trials must be >= 1, got {trials}")
+    if args.plant_noslip is not None and args.plant_noslip < 0:
+        raise E.EvalError(f"--plant-noslip must be >= 0, got {args.plant_noslip}")
     if args.duration is not None and not args.duration > 0:
         raise E.EvalError(f"--duration must be positive, got {args.duration}")
     durations = (E.QUICK if args.quick else E.FULL).with_all(args.duration)
@@ -95,7 +100,8 @@ def options(args) -> E.EvalOptions:
                          methods=tuple(args.methods) if args.methods else None, trials=trials, durations=durations,
                          seed=args.seed, progress=not args.no_progress,
                          operator=None if args.no_operator else E.Operator(),
-                         video_dir=args.out if args.video else None, **quick)
+                         video_dir=args.out if args.video else None, plant_noslip_iterations=args.plant_noslip,
+                         **quick)
 
 
 def main(argv=None) -> int:
@@ -113,6 +119,8 @@ def main(argv=None) -> int:
         written = []
         for name in names:
             res = E.RUNNERS[name](opts)
+            if opts.plant_noslip_iterations is not None:
+                res.notes.append(f"plant: MuJoCo noslip_iterations = {opts.plant_noslip_iterations} (no friction creep)")
             if opts.wbc_overrides:
                 shared = [k for k, _ in opts.wbc_overrides if k in E.SHARED_CONSTRAINTS]
                 res.notes.append(f"whole-body follower overrides ({args.follower_config}): {dict(opts.wbc_overrides)}"

@@ -85,6 +85,17 @@ class EvalOptions:
     # of 'ours' (Table IV's ours, every friction / rom variant, followers' WBC); a variant's own
     # fields win. Empty: DEPLOYMENT_CONFIG with the policy's training T4 gains.
     wbc_overrides: tuple[tuple[str, Any], ...] = ()
+    # MuJoCo noslip iterations in every episode's plant (None: the MJCF's 0, MuJoCo's soft friction,
+    # under which loaded feet creep on the slope and count as slips; docs/deploy.md).
+    plant_noslip_iterations: int | None = None
+
+    def plant(self):
+        """The PlantOptions of every episode, or None for the defaults."""
+        if self.plant_noslip_iterations is None:
+            return None
+        from wbcl_jax.deploy.loop import PlantOptions
+
+        return PlantOptions(noslip_iterations=self.plant_noslip_iterations)
 
     def wbc(self, variant: dict | None = None) -> dict | None:
         """The follower overrides of one WBC controller of ours: the file's, then the variant's."""
@@ -177,10 +188,11 @@ def trial_init(seed: int, trial: int) -> dict | None:
 class Runner:
     """Runs episodes with one progress bar per experiment and keeps a record of each."""
 
-    def __init__(self, name: str, total: int, progress: bool, video_dir: str | None = None):
+    def __init__(self, name: str, total: int, progress: bool, video_dir: str | None = None, plant=None):
         from tqdm.auto import tqdm
 
         self.name = name
+        self.plant = plant  # PlantOptions of every episode (None: the defaults)
         self.video_dir = pathlib.Path(video_dir) if video_dir else None
         self.bar = tqdm(total=total, desc=name, unit="episode", disable=not progress, file=sys.stderr,
                         dynamic_ncols=True)
@@ -192,8 +204,9 @@ class Runner:
 
         self.bar.set_postfix_str(f"{label} {scenario}")
         t0 = time.perf_counter()
+        plant = {"plant": self.plant} if self.plant is not None else {}
         log = run_episode(controller, scene, command, duration, seed=seed, init=init, stop_when=stop_when,
-                          steer=steer)
+                          steer=steer, **plant)
         wall = time.perf_counter() - t0
         self.bar.update(1)
         rec = {"experiment": self.name, "label": label, "scenario": scenario, "scene": scene, "seed": seed,
@@ -287,7 +300,7 @@ def run_table(opts: EvalOptions) -> Result:
         raise EvalError("table: no method can run (" + "; ".join(skipped) + ")")
     d, n = opts.durations, opts.trials
     goals = {s: goal_x(s) for s in ("slope", "stairs")}
-    runner = Runner("table", len(methods) * (2 + 2 * n), opts.progress, opts.video_dir)
+    runner = Runner("table", len(methods) * (2 + 2 * n), opts.progress, opts.video_dir, opts.plant())
     rows, ckpts, ramps = [], {}, {}
     try:
         for m in methods:
@@ -369,7 +382,7 @@ def run_friction(opts: EvalOptions) -> Result:
     ck = policy_checkpoint(opts)
     d = opts.durations
     variants = _variants_friction(opts)
-    runner = Runner("friction", len(variants), opts.progress, opts.video_dir)
+    runner = Runner("friction", len(variants), opts.progress, opts.video_dir, opts.plant())
     rows, logs = [], {}
     start = 0.5 * d.friction  # strides of the second half: steady walking
     try:
@@ -420,7 +433,7 @@ def run_rom(opts: EvalOptions) -> Result:
                 for r in opts.rom_deg]
     if opts.rom_no_t2:
         variants.append(("no T2", {"stack": T2_OFF_STACK}, None))
-    runner = Runner("rom", len(variants), opts.progress, opts.video_dir)
+    runner = Runner("rom", len(variants), opts.progress, opts.video_dir, opts.plant())
     rows, logs = [], {}
     start = 0.5 * d.rom
     mech = spec.joint_range[j]
@@ -463,7 +476,7 @@ def run_followers(opts: EvalOptions) -> Result:
 
     ck = policy_checkpoint(opts)
     d = opts.durations
-    runner = Runner("followers", 2, opts.progress, opts.video_dir)
+    runner = Runner("followers", 2, opts.progress, opts.video_dir, opts.plant())
     rows, logs = [], {}
     steady = 0.5 * d.followers
     try:
