@@ -52,7 +52,8 @@ class PlantOptions:
     iterations: int | None = None  # constraint-solver iterations; None keeps the MJCF's
     # MuJoCo's noslip post-solve iterations; None keeps the MJCF's (0). The soft friction of MuJoCo's
     # default solver lets a loaded foot creep inside its friction cone (7 cm in 4 s standing on the
-    # 20 deg ramp), which the slip hazard counts; noslip removes the creep (docs/deploy.md).
+    # 20 deg ramp), which the slip hazard counts; noslip removes the creep, though both walking
+    # controllers fared worse on such a plant (docs/deploy.md).
     noslip_iterations: int | None = None
     fall_tilt_deg: float = 60.0
     fall_clearance: float = 0.0  # m of trunk-box clearance above the terrain below which it fell
