@@ -139,15 +139,19 @@ def _creep_on_the_ramp(options: PlantOptions) -> np.ndarray:
     return np.linalg.norm(feet[1] - feet[0], axis=-1)
 
 
-def test_plant_noslip_removes_the_friction_creep_on_the_slope():
+def test_plant_noslip_or_impratio_removes_the_friction_creep_on_the_slope():
     """MuJoCo's soft friction lets loaded feet creep inside their friction cone (tan 20 deg = 0.36 < mu 1):
     ~3.5 cm in 2 s standing still, which the 4 cm slip hazard counts. noslip_iterations removes it."""
     default = _creep_on_the_ramp(PlantOptions())
     assert default.min() > 0.02, default
     noslip = _creep_on_the_ramp(PlantOptions(noslip_iterations=10))
     assert noslip.max() < 2e-3, noslip
+    stiff = _creep_on_the_ramp(PlantOptions(impratio=100.0))  # stiffer friction: most of the creep goes
+    assert stiff.max() < 0.3 * default.min(), stiff
     with pytest.raises(ValueError, match="noslip_iterations"):
         PlantOptions(noslip_iterations=-1)
+    with pytest.raises(ValueError, match="impratio"):
+        PlantOptions(impratio=0.0)
 
 
 def test_stand_time_hands_over_a_standing_robot(spec):
@@ -555,6 +559,7 @@ def test_example_configs_load(spec):
     ({"policy_dt": 0.015}, "'policy_dt'"),
     ({"plant_dt": 0.0015}, "'plant_dt'"),
     ({"plant_noslip_iterations": -1}, "'plant_noslip_iterations'"),
+    ({"plant_impratio": -1.0}, "'plant_impratio'"),
     ({"friction_range": [0.5, 0.1]}, "'friction_range'"),
     ({"contact_source": "vision"}, "'contact_source'"),
     ({"stand_time": -0.5}, "'stand_time'"),

@@ -324,8 +324,8 @@ def test_operator_steers_course_trials_back_to_the_centre_line():
     assert options(build_parser().parse_args([])).operator == E.Operator()
 
 
-def test_plant_noslip_option_reaches_every_episode(monkeypatch):
-    """--plant-noslip N: the eval's episodes run on a plant with MuJoCo's noslip iterations (no creep)."""
+def test_plant_options_reach_every_episode(monkeypatch):
+    """--plant-noslip N / --plant-impratio R: the eval's episodes run on a plant with those MuJoCo options."""
     from wbcl_jax.deploy import interface
     from wbcl_jax.deploy.controllers import StandController
     from wbcl_jax.eval import experiments as E
@@ -336,6 +336,9 @@ def test_plant_noslip_option_reaches_every_episode(monkeypatch):
     assert opts.plant().noslip_iterations == 10
     with pytest.raises(E.EvalError, match="--plant-noslip"):
         options(build_parser().parse_args(["--plant-noslip", "-1"]))
+    with pytest.raises(E.EvalError, match="--plant-impratio"):
+        options(build_parser().parse_args(["--plant-impratio", "0"]))
+    assert options(build_parser().parse_args(["--plant-impratio", "100"])).plant().impratio == 100.0
     seen, real = [], interface.run_episode
 
     def spy(*a, **kw):

@@ -54,6 +54,7 @@ class DeployConfig:
     plant_dt: float = 0.001  # MuJoCo step of the plant [s]; see loop.py for why 1 ms
     plant_iterations: int | None = None  # plant constraint-solver iterations; None keeps the MJCF's
     plant_noslip_iterations: int | None = None  # plant's noslip iterations (no friction creep); None: the MJCF's 0
+    plant_impratio: float | None = None  # plant's friction impedance ratio (less creep); None: the MJCF's 1
     follower: str = "wbc"  # 'wbc' (the paper's deployment stack) or 'pd' (the policy's training PD gains)
     follower_config: FollowerConfig = DEPLOYMENT_CONFIG
     # Stance for the follower: the estimator's contact probabilities, the foot pressure sensors, or
@@ -78,7 +79,7 @@ class DeployConfig:
         from wbcl_jax.deploy.loop import PlantOptions
 
         return PlantOptions(plant_dt=self.plant_dt, iterations=self.plant_iterations,
-                            noslip_iterations=self.plant_noslip_iterations,
+                            noslip_iterations=self.plant_noslip_iterations, impratio=self.plant_impratio,
                             fall_tilt_deg=self.fall_tilt_deg, stop_on_fall=self.stop_on_fall,
                             stand_time=self.stand_time)
 
@@ -119,6 +120,9 @@ def _validate(c: DeployConfig):
                                                   or isinstance(c.plant_noslip_iterations, bool)
                                                   or c.plant_noslip_iterations < 0):
         _err("plant_noslip_iterations", f"must be an integer >= 0, got {c.plant_noslip_iterations!r}")
+    if c.plant_impratio is not None and (isinstance(c.plant_impratio, bool) or not isinstance(c.plant_impratio, (int, float))
+                                         or not (math.isfinite(c.plant_impratio) and c.plant_impratio > 0)):
+        _err("plant_impratio", f"must be a positive number, got {c.plant_impratio!r}")
     if c.follower not in FOLLOWERS:
         _err("follower", f"must be one of {FOLLOWERS}, got {c.follower!r}")
     if c.contact_source not in CONTACT_SOURCES:

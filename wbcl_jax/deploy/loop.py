@@ -55,6 +55,9 @@ class PlantOptions:
     # 20 deg ramp), which the slip hazard counts; noslip removes the creep, though both walking
     # controllers fared worse on such a plant (docs/deploy.md).
     noslip_iterations: int | None = None
+    # MuJoCo's frictional-to-normal impedance ratio; None keeps the MJCF's (1). 100 (Menagerie's
+    # quadrupeds' value) stiffens friction: the ramp creep falls from 7 cm to under 6 mm (docs/deploy.md).
+    impratio: float | None = None
     fall_tilt_deg: float = 60.0
     fall_clearance: float = 0.0  # m of trunk-box clearance above the terrain below which it fell
     stop_on_fall: bool = True
@@ -71,6 +74,8 @@ class PlantOptions:
             raise ValueError(f"iterations: must be >= 1, got {self.iterations!r}")
         if self.noslip_iterations is not None and self.noslip_iterations < 0:
             raise ValueError(f"noslip_iterations: must be >= 0, got {self.noslip_iterations!r}")
+        if self.impratio is not None and not (math.isfinite(self.impratio) and self.impratio > 0):
+            raise ValueError(f"impratio: must be positive, got {self.impratio!r}")
         if not (math.isfinite(self.stand_time) and self.stand_time >= 0):
             raise ValueError(f"stand_time: must be >= 0 seconds, got {self.stand_time!r}")
         if not 0 < self.fall_tilt_deg <= 180:
@@ -111,6 +116,8 @@ class Plant:
             model.opt.iterations = options.iterations
         if options.noslip_iterations is not None:
             model.opt.noslip_iterations = options.noslip_iterations
+        if options.impratio is not None:
+            model.opt.impratio = options.impratio
         self.model = model
         self.options = options
         self.spec = robot_lib.robot_spec(model)

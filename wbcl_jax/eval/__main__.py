@@ -16,6 +16,7 @@ an error (exit status 2).
 from __future__ import annotations
 
 import argparse
+import math
 import pathlib
 import sys
 
@@ -59,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant-noslip", type=int, default=None, metavar="N",
                    help="MuJoCo noslip_iterations in the plant (default: the MJCF's 0, whose soft friction lets "
                         "loaded feet creep on the slope; docs/deploy.md)")
+    p.add_argument("--plant-impratio", type=float, default=None, metavar="R",
+                   help="MuJoCo impratio in the plant (default: the MJCF's 1; 100 stiffens friction, less creep)")
     p.add_argument("--video", action="store_true",
                    help="also write a GIF of each scenario's first trial to OUT (MuJoCo's offscreen renderer)")
     p.add_argument("--no-operator", action="store_true",
@@ -89,6 +92,8 @@ def options(args) -> E.EvalOptions:
         raise E.EvalError(f"--trials must be >= 1, got {trials}")
     if args.plant_noslip is not None and args.plant_noslip < 0:
         raise E.EvalError(f"--plant-noslip must be >= 0, got {args.plant_noslip}")
+    if args.plant_impratio is not None and not (math.isfinite(args.plant_impratio) and args.plant_impratio > 0):
+        raise E.EvalError(f"--plant-impratio must be positive, got {args.plant_impratio}")
     if args.duration is not None and not args.duration > 0:
         raise E.EvalError(f"--duration must be positive, got {args.duration}")
     durations = (E.QUICK if args.quick else E.FULL).with_all(args.duration)
@@ -101,6 +106,7 @@ def options(args) -> E.EvalOptions:
                          seed=args.seed, progress=not args.no_progress,
                          operator=None if args.no_operator else E.Operator(),
                          video_dir=args.out if args.video else None, plant_noslip_iterations=args.plant_noslip,
+                         plant_impratio=args.plant_impratio,
                          **quick)
 
 
@@ -121,6 +127,8 @@ def main(argv=None) -> int:
             res = E.RUNNERS[name](opts)
             if opts.plant_noslip_iterations is not None:
                 res.notes.append(f"plant: MuJoCo noslip_iterations = {opts.plant_noslip_iterations} (no friction creep)")
+            if opts.plant_impratio is not None:
+                res.notes.append(f"plant: MuJoCo impratio = {opts.plant_impratio}")
             if opts.wbc_overrides:
                 shared = [k for k, _ in opts.wbc_overrides if k in E.SHARED_CONSTRAINTS]
                 res.notes.append(f"whole-body follower overrides ({args.follower_config}): {dict(opts.wbc_overrides)}"

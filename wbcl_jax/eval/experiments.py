@@ -88,14 +88,15 @@ class EvalOptions:
     # MuJoCo noslip iterations in every episode's plant (None: the MJCF's 0, MuJoCo's soft friction,
     # under which loaded feet creep on the slope and count as slips; docs/deploy.md).
     plant_noslip_iterations: int | None = None
+    plant_impratio: float | None = None  # MuJoCo's impratio in the plant (None: the MJCF's 1)
 
     def plant(self):
         """The PlantOptions of every episode, or None for the defaults."""
-        if self.plant_noslip_iterations is None:
+        if self.plant_noslip_iterations is None and self.plant_impratio is None:
             return None
         from wbcl_jax.deploy.loop import PlantOptions
 
-        return PlantOptions(noslip_iterations=self.plant_noslip_iterations)
+        return PlantOptions(noslip_iterations=self.plant_noslip_iterations, impratio=self.plant_impratio)
 
     def wbc(self, variant: dict | None = None) -> dict | None:
         """The follower overrides of one WBC controller of ours: the file's, then the variant's."""
