@@ -299,27 +299,56 @@ def test_plane_height_is_zero_and_scan_has_35_points():
 
 def test_terrain_curriculum_promotes_and_demotes():
     env = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2))
+    legacy = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, terrain_demotion="legged_gym"))
     assert env.use_curriculum and env.terrain.grid_levels == 10
 
     class D:  # only qpos is read
         def __init__(self, xy):
             self.qpos = jnp.array([xy[0], xy[1], 0.2])
 
-    def nxt(level, walked, cmd=0.5, steps=1000):
+    def nxt(level, walked, cmd=0.5, steps=1000, travel=None, fell=False, e=env):
+        travel = (cmd * steps * 0.02, 0.0) if travel is None else travel
         info = {"terrain_level": jnp.array(level), "spawn_xy": jnp.zeros(2), "step": jnp.array(steps),
-                "command": jnp.array([cmd, 0.0, 0.0]), "rng": jax.random.PRNGKey(0)}
-        return int(env._next_level(info, D((walked, 0.0))))
+                "command": jnp.array([cmd, 0.0, 0.0]), "rng": jax.random.PRNGKey(0),
+                "cmd_travel": jnp.asarray(travel, jnp.float32)}
+        return int(e._next_level(info, D((walked, 0.0)), jnp.asarray(fell)))
 
-    assert nxt(3, 3.5) == 4  # past half a 6 m tile
-    assert nxt(3, 1.0) == 2  # under half of 0.5 m/s x 20 s
-    assert nxt(3, 4.0, cmd=0.5) == 4
-    assert nxt(0, 0.0) == 0  # never below the first level
-    assert 0 <= nxt(9, 5.0) <= 9  # solving the top level sends the robot to a random level
+    for e in (env, legacy):
+        assert nxt(3, 3.5, e=e) == 4  # past half a 6 m tile
+        assert nxt(3, 1.0, e=e) == 2  # under half of 0.5 m/s x 20 s
+        assert nxt(3, 4.0, cmd=0.5, e=e) == 4
+        assert nxt(0, 0.0, e=e) == 0  # never below the first level
+        assert 0 <= nxt(9, 5.0, e=e) <= 9  # solving the top level sends the robot to a random level
+    # Commands that turned back on themselves asked for 1.5 m net: a robot 1.2 m out tracked them and
+    # stays; the legacy rule compares with 0.5 m/s x 20 s and demotes it.
+    assert nxt(3, 1.2, travel=(0.9, 1.2)) == 3
+    assert nxt(3, 1.2, travel=(0.9, 1.2), e=legacy) == 2
+    assert nxt(3, 0.5, travel=(0.9, 1.2)) == 2  # a third of it: demoted
+    assert nxt(3, 1.2, travel=(0.9, 1.2), fell=True) == 2  # a fall demotes
+    assert nxt(3, 3.5, fell=True) == 4  # ... unless it got past half a tile first
+
+
+def test_commanded_travel_integrates_the_command_along_the_heading(flat_fns):
+    """info['cmd_travel'] is sum(R(heading) c_xy) dt over the episode, whatever the robot did."""
+    reset, step = flat_fns
+    state = reset(jax.random.split(jax.random.PRNGKey(3), N_ENVS))
+    expected = np.zeros((N_ENVS, 2))
+    for _ in range(3):
+        cmd = np.asarray(state.info["command"])
+        state = step(state, jnp.zeros((N_ENVS, 18)))
+        w, x, y, z = np.asarray(state.pipeline_state.qpos)[:, 3:7].T  # the heading after the step's physics
+        heading = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        c, s = np.cos(heading), np.sin(heading)
+        expected += 0.02 * np.stack([c * cmd[:, 0] - s * cmd[:, 1], s * cmd[:, 0] + c * cmd[:, 1]], axis=1)
+    assert np.abs(expected).max() > 1e-3  # some env was commanded to move
+    np.testing.assert_allclose(np.asarray(state.info["cmd_travel"]), expected, atol=1e-5)
 
 
 def test_config_validation():
     with pytest.raises(ValueError, match="unknown terms"):
         EnvConfig(reward_weights={"speed": 1.0})
+    with pytest.raises(ValueError, match="terrain_demotion"):
+        EnvConfig(terrain_demotion="never")
     with pytest.raises(ValueError, match="friction"):
         replace(EnvConfig(), randomization={"friction": (-0.1, 0.5)})
     with pytest.raises(ValueError, match="unknown field"):

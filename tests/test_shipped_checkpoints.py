@@ -38,6 +38,9 @@ def test_shipped_checkpoint_records_its_origin(path):
     # trained before the option existed (no key in meta): loaded as trained, the estimator reading the command
     assert ("estimator_sees_command" in meta["config"]["networks"]) == (path == ROUGH_AIR_EST)
     assert pol.cfg.networks.estimator_sees_command == (path != ROUGH_AIR_EST)
+    # ... and every one of them ran the terrain curriculum's legged_gym demotion rule
+    assert "terrain_demotion" not in meta["config"].get("env", {})
+    assert pol.cfg.env_config().terrain_demotion == "legged_gym"
 
 
 @pytest.mark.parametrize("path", [E2E, RMA], ids=lambda p: p.name)
@@ -158,13 +161,14 @@ def test_rough_air_est_was_trained_as_its_config_says_and_its_estimator_ignores_
     --set estimator.velocity_coef=10, which is experiments/rough_stiff_air_est.json; its pi_e reads no command."""
     from wbcl_jax.envs.hexapod import OBS_COMMAND
     from wbcl_jax.rl import config as config_lib
-    from wbcl_jax.rl.policy import Policy
+    from wbcl_jax.rl.policy import Policy, _with_legacy_defaults
 
     meta = json.loads((ROUGH_AIR_EST / "meta.json").read_text())
     cfg = config_lib.load(REPO / "experiments" / "rough_stiff_air_est.json")
     # log_every and keep_checkpoints: benchmarks/device_train_chunk.sh's bookkeeping options
-    shipped = config_lib.from_dict({**meta["config"], "name": cfg.name, "log_every": cfg.log_every,
-                                    "keep_checkpoints": cfg.keep_checkpoints})
+    # (with the fields added since set as it was trained: Policy.from_checkpoint's legacy defaults)
+    shipped = config_lib.from_dict({**_with_legacy_defaults(meta["config"]), "name": cfg.name,
+                                    "log_every": cfg.log_every, "keep_checkpoints": cfg.keep_checkpoints})
     assert shipped == cfg
     pol = Policy.from_checkpoint(ROUGH_AIR_EST)
     assert not pol.cfg.networks.estimator_sees_command

@@ -76,6 +76,11 @@ class EnvConfig:
     safety: SafetyConfig = SafetyConfig()
     terrain_curriculum: bool = True  # used on the terrain_grid scene
     max_init_level: int = 3
+    # Terrain demotion (design.md): "commanded" demotes a robot that fell or covered under half of
+    # the displacement its commands asked for (integrated in the world frame along its own heading);
+    # "legged_gym" (runs before 2026-12-23) demotes below half of |current command| x elapsed time,
+    # which demotes a perfect tracker whenever resampled commands turn back on themselves.
+    terrain_demotion: str = "commanded"
     spawn_height: float = 0.19  # m above the terrain; the default pose stands at ~0.175
     # The lowest foot starts this high above the terrain whatever the joint noise (then the trunk
     # height follows): a foot spawned inside the ground kicks the robot over (docs/design.md).
@@ -91,9 +96,15 @@ class EnvConfig:
             raise ValueError(f"air_time_target must be >= 0, got {self.air_time_target}")
         if self.ctrl_dt <= 0 or self.episode_length <= 0 or self.history_length < 1:
             raise ValueError("ctrl_dt, episode_length and history_length must be positive")
+        if self.terrain_demotion not in ("commanded", "legged_gym"):
+            raise ValueError(f"terrain_demotion must be 'commanded' or 'legged_gym', got {self.terrain_demotion!r}")
         lo, hi = self.randomization.friction
         if not 0 < lo <= hi:
             raise ValueError(f"randomization.friction must satisfy 0 < lo <= hi, got {self.randomization.friction}")
+
+
+# Fields added after checkpoints were shipped: a checkpoint whose config lacks one was trained as here.
+LEGACY_ENV_DEFAULTS = {"terrain_demotion": "legged_gym"}
 
 
 def replace(cfg, **changes):

@@ -223,6 +223,7 @@ class HexapodEnv(Env):
             "last_qvel": jnp.zeros(self.mx.nv),
             "last_tau": jnp.zeros(18),
             "spawn_xy": spawn_xy,
+            "cmd_travel": jnp.zeros(2),  # world-frame displacement the commands asked for (curriculum)
             "follower_state": self.follower.init_state(),
             "hazards": safety.init_hazards(jnp.zeros((6, 2)), contact),
             "contact": contact,
@@ -361,6 +362,12 @@ class HexapodEnv(Env):
         done = terminated | truncated
         reward = jnp.where(finite, reward, 0.0)
 
+        # The displacement this step's command asks for, along the robot's own heading (curriculum).
+        heading = jnp.arctan2(rot[1, 0], rot[0, 0])
+        c, s_ = jnp.cos(heading), jnp.sin(heading)
+        cx, cy = info["command"][0], info["command"][1]
+        cmd_travel = info["cmd_travel"] + self.cfg.ctrl_dt * jnp.stack([c * cx - s_ * cy, s_ * cx + c * cy])
+
         # Command resampling within an episode.
         resample_every = max(int(round(self.cfg.commands.resample_s / self.cfg.ctrl_dt)), 1)
         cmd = jnp.where(step_i % resample_every == 0, self._sample_command(k_cmd, info["cmd_progress"]),
@@ -374,7 +381,7 @@ class HexapodEnv(Env):
             "last_actions": jnp.stack([action, last[0], last[1]]),
             "last_qvel": data.qvel, "last_tau": tau, "follower_state": fstate, "hazards": hazards,
             "truncation": truncated.astype(jnp.float32), "history": history, "contact": contact,
-            "feet_air_time": air_time,
+            "feet_air_time": air_time, "cmd_travel": cmd_travel,
             "episode_done": done.astype(jnp.float32),
         })
         obs = self._observations(data, info, contact, history)
@@ -394,14 +401,17 @@ class HexapodEnv(Env):
             return new
         return self._auto_reset(new, k_reset, terminated)
 
-    def _next_level(self, info, data):
-        """legged_gym's rule: promote past half a tile, demote below half the commanded distance."""
+    def _next_level(self, info, data, fell):
+        """legged_gym's promotion (past half a tile); demotion per ``EnvConfig.terrain_demotion``."""
         if not self.use_curriculum:
             return info["terrain_level"]
         walked = jnp.linalg.norm(data.qpos[:2] - info["spawn_xy"])
-        t_ep = info["step"] * self.cfg.ctrl_dt
         promote = walked > self.terrain.tile / 2
-        demote = walked < 0.5 * jnp.linalg.norm(info["command"][:2]) * t_ep
+        if self.cfg.terrain_demotion == "legged_gym":
+            t_ep = info["step"] * self.cfg.ctrl_dt
+            demote = walked < 0.5 * jnp.linalg.norm(info["command"][:2]) * t_ep
+        else:
+            demote = fell | (walked < 0.5 * jnp.linalg.norm(info["cmd_travel"]))
         lvl = info["terrain_level"] + promote.astype(jnp.int32) - (demote & ~promote).astype(jnp.int32)
         top = self.terrain.grid_levels - 1
         k = jax.random.fold_in(info["rng"], 7)
@@ -410,7 +420,7 @@ class HexapodEnv(Env):
 
     def _auto_reset(self, state: State, rng, terminated) -> State:
         info = state.info
-        level = self._next_level(info, state.pipeline_state)
+        level = self._next_level(info, state.pipeline_state, terminated)
         fresh = self._reset(rng, level, info["terrain_type"], info["cmd_progress"], info["penalty_scale"],
                             data=state.pipeline_state)
         done = state.done > 0

@@ -55,13 +55,13 @@ def split_estimate(e_hat):
 
 
 def _with_legacy_defaults(config: dict) -> dict:
-    """A checkpoint's config with the network fields it predates set as it was trained."""
+    """A checkpoint's config with the network and env fields it predates set as it was trained."""
+    from wbcl_jax.envs.config import LEGACY_ENV_DEFAULTS
     from wbcl_jax.rl.networks import LEGACY_NETWORK_DEFAULTS
 
-    nets = dict(config.get("networks") or {})
-    for k, v in LEGACY_NETWORK_DEFAULTS.items():
-        nets.setdefault(k, v)
-    return {**config, "networks": nets}
+    nets = {**LEGACY_NETWORK_DEFAULTS, **(config.get("networks") or {})}
+    env = {**LEGACY_ENV_DEFAULTS, **(config.get("env") or {})}
+    return {**config, "networks": nets, "env": env}
 
 
 class Policy:
