@@ -151,7 +151,8 @@ class Trainer:
         }
 
     # ------------------------------------------------------------------ init
-    def init(self, seed: int | None = None, shard: bool = True) -> TrainState:
+    def init(self, seed: int | None = None, shard: bool = True, env_state=None) -> TrainState:
+        """A fresh training state; ``env_state``, if given, replaces the envs' reset (``from_learner``)."""
         seed = self.cfg.seed if seed is None else seed
         rng = jax.random.PRNGKey(seed)
         rng, k_net, k_env = jax.random.split(rng, 3)
@@ -162,7 +163,8 @@ class Trainer:
             opt_state["student"] = self.student_opt.init(params["student"])
         cur = {"penalty_scale": jnp.asarray(self.cfg.curriculum.penalty_start, jnp.float32),
                "cmd_progress": jnp.asarray(self.cfg.curriculum.cmd_start, jnp.float32)}
-        env_state = self._reset(jax.random.split(k_env, self.cfg.num_envs))
+        if env_state is None:
+            env_state = self._reset(jax.random.split(k_env, self.cfg.num_envs))
         env_state = self.env.set_curriculum(env_state, **cur)
         e = self.cfg.num_envs
         state = TrainState(params=params, opt_state=opt_state, normalizer=self.nets.init_normalizer(),
@@ -381,14 +383,13 @@ class Trainer:
         """A full state: ``learner``'s parameters, optimisers, normaliser, curricula, RNG and
         iteration with freshly reset envs (set to the learner's curriculum values), spread over the
         terrain grid's tiles as ``terrain_counts`` (``terrain_counts()`` of the run it came from) says."""
-        fresh = self.init(seed=seed, shard=False)
-        env_state = fresh.env_state
+        on_tiles = None  # envs on the recorded tiles, else init's reset (one reset either way)
         if terrain_counts is not None and self.env.use_curriculum:
-            seed = self.cfg.seed if seed is None else seed
-            k_env = jax.random.split(jax.random.PRNGKey(seed), 3)[2]  # init's env key
-            on_tiles = self._envs_on_tiles(terrain_counts, k_env, seed)
-            env_state = env_state if on_tiles is None else on_tiles
-        env_state = self.env.set_curriculum(env_state, **learner.curriculum)
+            s = self.cfg.seed if seed is None else seed
+            k_env = jax.random.split(jax.random.PRNGKey(s), 3)[2]  # init's env key
+            on_tiles = self._envs_on_tiles(terrain_counts, k_env, s)
+        fresh = self.init(seed=seed, shard=False, env_state=on_tiles)
+        env_state = self.env.set_curriculum(fresh.env_state, **learner.curriculum)
         state = learner.replace(env_state=env_state, ep_return=fresh.ep_return, ep_length=fresh.ep_length)
         return self.shard(_tree_asarray(state))
 
