@@ -328,6 +328,23 @@ def test_terrain_curriculum_promotes_and_demotes():
     assert nxt(3, 3.5, fell=True) == 4  # ... unless it got past half a tile first
 
 
+def test_commands_off_the_flat_tiles_keep_the_start_ranges_from_rough_command_level():
+    env = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2))
+    legacy = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, rough_command_level=None))
+    assert env.cfg.rough_command_level == 2 and env._flat_types == (5,)  # the MJCF names its columns
+    prog = lambda e, lvl, t: float(e._command_progress(jnp.asarray(0.8), jnp.asarray(lvl), jnp.asarray(t)))  # noqa: E731
+    assert prog(env, 1, 2) == pytest.approx(0.8)  # below the level: the grown ranges
+    assert prog(env, 2, 2) == 0.0 and prog(env, 9, 0) == 0.0  # stairs, slopes from level 2: start ranges
+    assert prog(env, 9, 5) == pytest.approx(0.8)  # the flat column keeps them at any level
+    assert prog(legacy, 9, 2) == pytest.approx(0.8)
+    c = env.cfg.commands
+    keys = jax.random.split(jax.random.PRNGKey(0), 400)
+    sample = jax.vmap(lambda k, t: env._sample_command(k, jnp.asarray(1.0), jnp.asarray(4), t), in_axes=(0, None))
+    rough, flat = np.asarray(sample(keys, jnp.asarray(2))), np.asarray(sample(keys, jnp.asarray(5)))
+    assert np.all(np.abs(rough) <= np.array([c.lin_x_start, c.lin_y_start, c.yaw_start]) + 1e-6)
+    assert np.abs(flat[:, 0]).max() > c.lin_x_start and np.abs(flat[:, 2]).max() > c.yaw_start
+
+
 def test_commanded_travel_integrates_the_command_along_the_heading(flat_fns):
     """info['cmd_travel'] is sum(R(heading) c_xy) dt over the episode, whatever the robot did."""
     reset, step = flat_fns
@@ -349,6 +366,8 @@ def test_config_validation():
         EnvConfig(reward_weights={"speed": 1.0})
     with pytest.raises(ValueError, match="terrain_demotion"):
         EnvConfig(terrain_demotion="never")
+    with pytest.raises(ValueError, match="rough_command_level"):
+        EnvConfig(rough_command_level=-1)
     with pytest.raises(ValueError, match="friction"):
         replace(EnvConfig(), randomization={"friction": (-0.1, 0.5)})
     with pytest.raises(ValueError, match="unknown field"):

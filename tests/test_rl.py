@@ -366,10 +366,12 @@ def test_experiment_configs_load():
     assert replace(est, name=air.name, networks=air.networks, estimator=air.estimator) == air
     # ... they pin the terrain demotion rule they ran with too; rough_air_cmd goes on with the new one
     for n in ("e2e", "rma", "rough", "rough_stiff", "rough_stiff_air", "rough_stiff_air_est"):
-        assert config_lib.load(REPO / "experiments" / f"{n}.json").env_config().terrain_demotion == "legged_gym", n
+        env = config_lib.load(REPO / "experiments" / f"{n}.json").env_config()
+        assert (env.terrain_demotion, env.rough_command_level) == ("legged_gym", None), n
     cmd = config_lib.load(REPO / "experiments" / "rough_air_cmd.json")
     from wbcl_jax.envs import EnvConfig
     assert cmd.env_config().terrain_demotion == "commanded" == EnvConfig().terrain_demotion
+    assert cmd.env_config().rough_command_level == 2 == EnvConfig().rough_command_level
     assert replace(cmd, name=est.name, env=est.env) == est
 
 

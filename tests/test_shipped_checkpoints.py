@@ -38,9 +38,9 @@ def test_shipped_checkpoint_records_its_origin(path):
     # trained before the option existed (no key in meta): loaded as trained, the estimator reading the command
     assert ("estimator_sees_command" in meta["config"]["networks"]) == (path == ROUGH_AIR_EST)
     assert pol.cfg.networks.estimator_sees_command == (path != ROUGH_AIR_EST)
-    # ... and every one of them ran the terrain curriculum's legged_gym demotion rule
-    assert "terrain_demotion" not in meta["config"].get("env", {})
-    assert pol.cfg.env_config().terrain_demotion == "legged_gym"
+    # ... and every one of them ran the terrain curriculum's legged_gym demotion rule, commands grown everywhere
+    assert not {"terrain_demotion", "rough_command_level"} & set(meta["config"].get("env", {}))
+    assert pol.cfg.env_config().terrain_demotion == "legged_gym" and pol.cfg.env_config().rough_command_level is None
 
 
 @pytest.mark.parametrize("path", [E2E, RMA], ids=lambda p: p.name)

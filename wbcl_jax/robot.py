@@ -55,6 +55,15 @@ def numeric(model: mujoco.MjModel, name: str) -> np.ndarray | None:
     return np.array(model.numeric_data[adr:adr + n])
 
 
+def text(model: mujoco.MjModel, name: str) -> str | None:
+    """A custom text element's data (e.g. the terrain grid's type names), None if absent."""
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXT, name)
+    if i < 0:
+        return None
+    adr, n = model.text_adr[i], model.text_size[i]
+    return bytes(model.text_data[adr:adr + n]).split(b"\0", 1)[0].decode()
+
+
 @dataclasses.dataclass(frozen=True)
 class RobotSpec:
     """Indices and limits of the hexapod in a compiled model. Arrays are numpy (static)."""

@@ -295,7 +295,8 @@ def main() -> None:
     z = training_grid()
     hx, hy = z.shape[1] * GRID_RES / 2, z.shape[0] * GRID_RES / 2
     # The env reads the grid layout from here: levels (rows along y), types (columns along x), tile size.
-    layout = f'\n  <custom><numeric name="terrain_grid" data="{GRID_LEVELS} {len(GRID_TYPES)} {GRID_TILE}"/></custom>'
+    layout = (f'\n  <custom><numeric name="terrain_grid" data="{GRID_LEVELS} {len(GRID_TYPES)} {GRID_TILE}"/>'
+              f'<text name="terrain_grid_types" data="{" ".join(GRID_TYPES)}"/></custom>')
     (HERE / "scene_terrain_grid.xml").write_text(_hfield_scene("terrain_grid", z, hx, hy, custom=layout))
 
 

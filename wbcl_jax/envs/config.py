@@ -81,6 +81,10 @@ class EnvConfig:
     # "legged_gym" (runs before 2026-12-23) demotes below half of |current command| x elapsed time,
     # which demotes a perfect tracker whenever resampled commands turn back on themselves.
     terrain_demotion: str = "commanded"
+    # From this terrain level up, tiles other than the grid's flat ones draw commands from the command
+    # curriculum's start ranges (CommandConfig.*_start), not its grown ones: full-speed turns on stairs
+    # kept the levels down (design.md). None (runs before 2026-12-23): the grown ranges on every tile.
+    rough_command_level: int | None = 2
     spawn_height: float = 0.19  # m above the terrain; the default pose stands at ~0.175
     # The lowest foot starts this high above the terrain whatever the joint noise (then the trunk
     # height follows): a foot spawned inside the ground kicks the robot over (docs/design.md).
@@ -98,13 +102,17 @@ class EnvConfig:
             raise ValueError("ctrl_dt, episode_length and history_length must be positive")
         if self.terrain_demotion not in ("commanded", "legged_gym"):
             raise ValueError(f"terrain_demotion must be 'commanded' or 'legged_gym', got {self.terrain_demotion!r}")
+        if self.rough_command_level is not None and (isinstance(self.rough_command_level, bool)
+                                                     or not isinstance(self.rough_command_level, int)
+                                                     or self.rough_command_level < 0):
+            raise ValueError(f"rough_command_level must be an integer >= 0 or None, got {self.rough_command_level!r}")
         lo, hi = self.randomization.friction
         if not 0 < lo <= hi:
             raise ValueError(f"randomization.friction must satisfy 0 < lo <= hi, got {self.randomization.friction}")
 
 
 # Fields added after checkpoints were shipped: a checkpoint whose config lacks one was trained as here.
-LEGACY_ENV_DEFAULTS = {"terrain_demotion": "legged_gym"}
+LEGACY_ENV_DEFAULTS = {"terrain_demotion": "legged_gym", "rough_command_level": None}
 
 
 def replace(cfg, **changes):

@@ -98,6 +98,10 @@ class HexapodEnv(Env):
         grid = (int(layout[0]), int(layout[1]), float(layout[2])) if layout is not None else None
         self.terrain = terrain.terrain_info(self.mj_model, self.spec.terrain_geom_id, grid)
         self.use_curriculum = config.terrain_curriculum and grid is not None
+        names = (robot_lib.text(self.mj_model, "terrain_grid_types") or "").split()
+        # Grid columns whose tiles stay flat at every level: the command curriculum's full ranges
+        # apply there at any level (EnvConfig.rough_command_level).
+        self._flat_types = tuple(i for i, n in enumerate(names) if n == "flat")
         self._default_pose = jnp.asarray(self.spec.default_pose, jnp.float32)
         self._kp0 = jnp.broadcast_to(jnp.asarray(self.follower.kp, jnp.float32), (18,))
         self._kd0 = jnp.broadcast_to(jnp.asarray(self.follower.kd, jnp.float32), (18,))
@@ -156,10 +160,20 @@ class HexapodEnv(Env):
                 "kp": self._kp0 * gk, "kd": self._kd0 * gd,
                 "terrain_level": level.astype(jnp.int32), "terrain_type": ttype.astype(jnp.int32)}
 
-    def _sample_command(self, rng, progress):
+    def _command_progress(self, progress, level, ttype):
+        """The command curriculum's progress on this tile: its start ranges (0) off the flat tiles
+        from ``rough_command_level`` up (legged_gym keeps rough-terrain commands to +-1 m/s)."""
+        lvl0 = self.cfg.rough_command_level
+        if not self.use_curriculum or lvl0 is None:
+            return progress
+        flat = jnp.isin(jnp.asarray(ttype), jnp.asarray(self._flat_types or (-1,), jnp.int32))
+        return jnp.where((jnp.asarray(level) >= lvl0) & ~flat, 0.0, progress)
+
+    def _sample_command(self, rng, progress, level=0, ttype=0):
         c = self.cfg.commands
         if c.fixed is not None:
             return jnp.asarray(c.fixed, jnp.float32)
+        progress = self._command_progress(progress, level, ttype)
         hi = jnp.array([c.lin_x_start, c.lin_y_start, c.yaw_start]) + progress * jnp.array(
             [c.lin_x_max - c.lin_x_start, c.lin_y_max - c.lin_y_start, c.yaw_max - c.yaw_start])
         k1, k2 = jax.random.split(rng)
@@ -210,7 +224,7 @@ class HexapodEnv(Env):
         else:
             data = data.replace(qpos=qpos, qvel=zeros_v, qacc=zeros_v, qacc_warmstart=zeros_v,
                                 ctrl=jnp.zeros_like(data.ctrl), time=jnp.zeros_like(data.time))
-        cmd = self._sample_command(k_cmd, cmd_progress)
+        cmd = self._sample_command(k_cmd, cmd_progress, level, ttype)
         # The robot spawns with every foot above the terrain: none touches it yet.
         contact = jnp.zeros(6, bool)
         info.update({
@@ -370,7 +384,8 @@ class HexapodEnv(Env):
 
         # Command resampling within an episode.
         resample_every = max(int(round(self.cfg.commands.resample_s / self.cfg.ctrl_dt)), 1)
-        cmd = jnp.where(step_i % resample_every == 0, self._sample_command(k_cmd, info["cmd_progress"]),
+        cmd = jnp.where(step_i % resample_every == 0, self._sample_command(k_cmd, info["cmd_progress"], info["terrain_level"],
+                                                                              info["terrain_type"]),
                         info["command"])
 
         obs_t = self._obs_state(data, cmd, action)
