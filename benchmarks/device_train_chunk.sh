@@ -8,6 +8,8 @@
 # Usage on the device machine, from the repo root, after installing .whl (docs/benchmarks.md):
 #   bash benchmarks/device_train_chunk.sh CONFIG MINUTES [LEARNER_DIR|-] [TRAIN OPTIONS...]
 # ('-': no learner to start from; the options go to wbcl_jax.train, e.g. --set wbc.max_iter=6)
+# Prefix WBCL_GIT_REVISION=$(git rev-parse HEAD), expanded here, into the device command: the device's
+# copy of the checkout carried a stale .git on 2026-12-23, so checkpoints recorded an older revision.
 # Here, between chunks: mkdir -p .ckpt/flat && tar xf /work/.device/N/learner.tar -C .ckpt/flat
 # and carry [".whl", ".ckpt"] with LEARNER_DIR=.ckpt/flat/learner on the next call
 # (and mkdir -p .jaxcache && tar xf /work/.device/N/jaxcache.tar -C .jaxcache; carry ".jaxcache" too).

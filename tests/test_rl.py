@@ -206,6 +206,28 @@ def test_keep_last_few(after_one, tmp_path):
     assert [p.name for p in checkpoint.list_checkpoints(tmp_path)] == ["step_00000003", "step_00000004"]
 
 
+def test_git_revision_names_the_checkout_or_the_callers_revision(monkeypatch):
+    monkeypatch.delenv("WBCL_GIT_REVISION", raising=False)
+    rev = checkpoint.git_revision()
+    assert rev == "unknown" or len(rev.split("-")[0]) == 40
+    monkeypatch.setenv("WBCL_GIT_REVISION", "0123abc")
+    assert checkpoint.git_revision() == "0123abc"
+
+
+def test_meta_config_writes_out_the_fields_with_legacy_defaults(tiny_cfg):
+    """A checkpoint's meta names the env fields that a meta without them would read as legacy."""
+    from wbcl_jax.envs.config import LEGACY_ENV_DEFAULTS
+    from wbcl_jax.rl.policy import _with_legacy_defaults
+
+    d = config_lib.meta_dict(tiny_cfg)
+    assert set(LEGACY_ENV_DEFAULTS) <= set(d["env"])
+    back = config_lib.from_dict(_with_legacy_defaults(json.loads(json.dumps(d))))
+    assert back.env_config() == tiny_cfg.env_config()
+    # the same dict without them loads as a run from before they existed
+    old = {**d, "env": {k: v for k, v in d["env"].items() if k not in LEGACY_ENV_DEFAULTS}}
+    assert config_lib.from_dict(_with_legacy_defaults(old)).env_config().rough_command_level is None
+
+
 def test_policy_from_checkpoint(tiny_cfg, after_one, tmp_path):
     from wbcl_jax.rl.policy import Policy
 

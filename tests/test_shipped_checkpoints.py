@@ -20,27 +20,33 @@ FLAT_STIFF_FT = REPO / "checkpoints" / "flat_stiff_ft"
 FLAT_STIFF_START = REPO / "checkpoints" / "flat_stiff_start"
 ROUGH_AIR = REPO / "checkpoints" / "rough_air"
 ROUGH_AIR_EST = REPO / "checkpoints" / "rough_air_est"
+ROUGH_AIR_CMD = REPO / "checkpoints" / "rough_air_cmd"
 E2E = REPO / "checkpoints" / "e2e"
 RMA = REPO / "checkpoints" / "rma"
 
 
 @pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT, FLAT_STIFF_START, ROUGH_AIR,
-                                  ROUGH_AIR_EST], ids=lambda p: p.name)
+                                  ROUGH_AIR_EST, ROUGH_AIR_CMD], ids=lambda p: p.name)
 def test_shipped_checkpoint_records_its_origin(path):
     meta = json.loads((path / "meta.json").read_text())
     assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd", "flat_stiff", "flat_stiff_start",
-                                                                          "rough_stiff_air")
+                                                                          "rough_stiff_air", "rough_air_cmd")
     assert meta["env_steps"] > 50_000_000 and meta["git_revision"]
     from wbcl_jax.rl.policy import Policy
 
     pol = Policy.from_checkpoint(path)
     assert pol.cfg.networks.method == "wbcl" and pol.history_length == 32
     # trained before the option existed (no key in meta): loaded as trained, the estimator reading the command
-    assert ("estimator_sees_command" in meta["config"]["networks"]) == (path == ROUGH_AIR_EST)
-    assert pol.cfg.networks.estimator_sees_command == (path != ROUGH_AIR_EST)
-    # ... and every one of them ran the terrain curriculum's legged_gym demotion rule, commands grown everywhere
-    assert not {"terrain_demotion", "rough_command_level"} & set(meta["config"].get("env", {}))
-    assert pol.cfg.env_config().terrain_demotion == "legged_gym" and pol.cfg.env_config().rough_command_level is None
+    hidden = path in (ROUGH_AIR_EST, ROUGH_AIR_CMD)
+    assert ("estimator_sees_command" in meta["config"]["networks"]) == hidden
+    assert pol.cfg.networks.estimator_sees_command == (not hidden)
+    env = pol.cfg.env_config()
+    if path == ROUGH_AIR_CMD:  # the terrain curriculum's rules of 2026-12-23, written in its meta
+        assert (meta["config"]["env"]["terrain_demotion"], meta["config"]["env"]["rough_command_level"]) == ("commanded", 2)
+        assert (env.terrain_demotion, env.rough_command_level) == ("commanded", 2)
+    else:  # ... the others ran legged_gym's demotion with commands grown on every tile
+        assert not {"terrain_demotion", "rough_command_level"} & set(meta["config"].get("env", {}))
+        assert (env.terrain_demotion, env.rough_command_level) == ("legged_gym", None)
 
 
 @pytest.mark.parametrize("path", [E2E, RMA], ids=lambda p: p.name)
@@ -154,6 +160,27 @@ def test_rough_air_sets_off_from_a_standing_zero_command():
     assert log.base_pos[-1, 0] - log.base_pos[np.searchsorted(log.t, 0.5), 0] > 2.0  # standing: ~0.1 m
     assert 0.35 < _mean_vx(log, start_s=3.0) < 1.0
     _assert_no_torque_hazard(h)
+
+
+def test_rough_air_cmd_was_trained_as_its_config_says_from_rough_air_est():
+    """rough_air_cmd: rough_air_est continued with experiments/rough_air_cmd.json (the terrain curriculum's
+    commanded demotion, start command ranges on rough tiles from level 2); its tiles sit higher."""
+    from wbcl_jax.rl import config as config_lib
+    from wbcl_jax.rl.policy import _with_legacy_defaults
+
+    meta = json.loads((ROUGH_AIR_CMD / "meta.json").read_text())
+    cfg = config_lib.load(REPO / "experiments" / "rough_air_cmd.json")
+    shipped = config_lib.from_dict({**_with_legacy_defaults(meta["config"]), "log_every": cfg.log_every,
+                                    "keep_checkpoints": cfg.keep_checkpoints})
+    assert shipped == cfg
+    before = json.loads((ROUGH_AIR_EST / "meta.json").read_text())
+    assert meta["step"] > before["step"] and meta["env_steps"] > before["env_steps"]
+
+    def mean_level(m):
+        c = np.asarray(m["terrain_counts"], float)
+        return float((c.sum(axis=1) * np.arange(c.shape[0])).sum() / c.sum())
+
+    assert mean_level(meta) > mean_level(before) + 1.0
 
 
 def test_rough_air_est_was_trained_as_its_config_says_and_its_estimator_ignores_the_command():

@@ -47,6 +47,10 @@ def _sha(x: np.ndarray) -> str:
 
 
 def git_revision(cwd: str | os.PathLike | None = None) -> str:
+    """HEAD (+ "-dirty"), or ``WBCL_GIT_REVISION`` when set: a copied checkout (the device machine's)
+    may carry a stale ``.git``, so the caller names the revision it copied."""
+    if os.environ.get("WBCL_GIT_REVISION"):
+        return os.environ["WBCL_GIT_REVISION"]
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd or pathlib.Path(__file__).parent,
                              capture_output=True, text=True, timeout=10).stdout.strip()

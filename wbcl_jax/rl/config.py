@@ -197,6 +197,18 @@ def load(path: str | pathlib.Path) -> TrainConfig:
     return from_dict(data, where=str(path))
 
 
+def meta_dict(cfg: TrainConfig) -> dict:
+    """``cfg.to_dict()`` for a checkpoint's meta, with the env fields that have legacy defaults
+    (``envs.config.LEGACY_ENV_DEFAULTS``) written out as they were in effect: a meta without them
+    is read as a run from before they existed."""
+    from wbcl_jax.envs.config import LEGACY_ENV_DEFAULTS
+
+    d = cfg.to_dict()
+    env = cfg.env_config()
+    d["env"] = {**{k: getattr(env, k) for k in LEGACY_ENV_DEFAULTS}, **d["env"]}
+    return d
+
+
 def override(cfg: TrainConfig, **changes: Any) -> TrainConfig:
     """Replace top-level fields; dotted names (``ppo.learning_rate``) reach into sections."""
     d = cfg.to_dict()

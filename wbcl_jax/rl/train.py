@@ -37,7 +37,7 @@ from flax import struct
 
 from wbcl_jax._compiled_cache import CompiledCache
 from wbcl_jax.rl import losses
-from wbcl_jax.rl.config import TrainConfig
+from wbcl_jax.rl.config import TrainConfig, meta_dict
 from wbcl_jax.rl.networks import NORM_KEYS, Networks, estimate_to_features
 
 AXIS = "dev"
@@ -139,7 +139,7 @@ class Trainer:
 
     def schedule_description(self) -> dict:
         """What the logs and checkpoints record about the curricula."""
-        c = self.cfg.curriculum
+        c, e = self.cfg.curriculum, self.env_cfg
         return {
             "penalty_scale": f"linear {c.penalty_start} -> 1.0 over {c.penalty_ramp_iters} iterations, "
                              f"multiplying the penalty terms' Table II weights",
@@ -147,7 +147,9 @@ class Trainer:
                               "linear": f"linear {c.cmd_start} -> 1.0 over {c.cmd_ramp_iters} iterations",
                               "fixed": f"fixed at {c.cmd_start}"}[c.cmd_mode]
                              + "; ranges grow to the env's max (2.3 m/s, 2.6 rad/s)"),
-            "terrain": "env-side legged_gym promotion/demotion on the terrain_grid scene",
+            "terrain": (f"env-side on the terrain_grid scene: legged_gym promotion, '{e.terrain_demotion}' demotion; "
+                        + ("commands grown on every tile" if e.rough_command_level is None else
+                           f"start command ranges off the flat tiles from level {e.rough_command_level}")),
         }
 
     # ------------------------------------------------------------------ init
@@ -476,7 +478,7 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
     ckpt_dir = out / "checkpoints"
     out.mkdir(parents=True, exist_ok=True)
     trainer = get_trainer(cfg, devices)
-    meta_base = {"config": cfg.to_dict(), "schedule": trainer.schedule_description(),
+    meta_base = {"config": meta_dict(cfg), "schedule": trainer.schedule_description(),
                  "devices": trainer.n_devices}
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
 
