@@ -224,6 +224,19 @@ def test_rough_air_est_sets_off_from_a_standing_zero_command_and_tracks_near_it(
     _assert_no_torque_hazard(h)
 
 
+@pytest.mark.slow
+def test_rough_air_cmd_climbs_the_20_degree_ramp():
+    """rough_air_cmd (rough_air_est + 295 GPU iterations on the terrain curriculum of 2026-12-23): 0.5 m/s
+    up the slope course's 20 deg ramp (foot at x ~0.9 m) under the deployment follower, unsteered, 9 s:
+    it climbs without falling (measured at XLA's default optimisation: x 4.35 m, 1.20 m up; rough_air_est
+    the same way: x 2.78 m, 0.64 m up)."""
+    log, h = _deploy_flat_stiff(ROUGH_AIR_CMD, (0.5, 0.0, 0.0), duration=9.0, scene="slope")
+    assert not log.fell
+    assert log.base_pos[-1, 0] > 3.5, log.base_pos[-1]
+    assert log.base_pos[-1, 2] - log.base_pos[0, 2] > 0.9  # tan(20 deg) x the ~3 m of ramp climbed
+    _assert_no_torque_hazard(h)
+
+
 def _mean_vx(log, start_s):
     """Mean forward speed [m/s] from ``start_s`` to the end, from the trunk's displacement."""
     i = np.searchsorted(log.t, start_s)
@@ -235,9 +248,9 @@ def _assert_no_torque_hazard(h):
     assert h["hazard_torque"] == 0 and h["max_torque"] <= 20.0 + 1e-3, h
 
 
-def _deploy_flat_stiff(path, command, duration=4.0, config="flat_stiff.toml"):
-    """``duration`` s on flat ground in the deployment loop with experiments/deploy/``config`` and the
-    safety monitor; ``command`` a (3,) tuple or a function of time."""
+def _deploy_flat_stiff(path, command, duration=4.0, config="flat_stiff.toml", scene="flat"):
+    """``duration`` s on ``scene`` (flat ground) in the deployment loop with experiments/deploy/``config``
+    and the safety monitor; ``command`` a (3,) tuple or a function of time."""
     from wbcl_jax.deploy import config as cfg_lib
     from wbcl_jax.deploy.controllers import PolicyController
     from wbcl_jax.deploy.interface import run_episode
@@ -249,7 +262,7 @@ def _deploy_flat_stiff(path, command, duration=4.0, config="flat_stiff.toml"):
     cfg = cfg_lib.load_deploy_config(REPO / "experiments" / "deploy" / config, spec=spec)
     ctrl = PolicyController.from_config(Policy.from_checkpoint(path), cfg)
     monitor = SafetyMonitor(spec, control_dt=cfg.control_dt)
-    log = run_episode(ctrl, "flat", command, duration, seed=0, control_dt=cfg.control_dt, monitor=monitor,
+    log = run_episode(ctrl, scene, command, duration, seed=0, control_dt=cfg.control_dt, monitor=monitor,
                       plant=cfg.plant_options(), noise=cfg.noise)
     return log, monitor.summary()
 
