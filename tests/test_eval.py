@@ -185,6 +185,14 @@ def test_missing_checkpoint_of_a_named_method_is_an_error(tmp_path):
     assert rc == 2 and "bogus" in err
 
 
+def test_default_checkpoints_are_shipped_and_of_their_method():
+    from wbcl_jax import baselines as B
+
+    for method in ("ours", "e2e", "rma"):
+        assert B.load_policy(None, method).cfg.networks.method == B.POLICY_METHOD[method]
+    assert B.DEFAULT_CHECKPOINTS["ours"] == "checkpoints/rough_air_cmd"
+
+
 def test_unnamed_methods_without_checkpoints_are_skipped(ckpts, tmp_path, monkeypatch):
     from wbcl_jax import baselines as B
     from wbcl_jax.eval import experiments as E
