@@ -42,4 +42,6 @@ keys = ("env/reward", "env/lin_vel_error", "perf/env_steps_per_s", "curriculum/c
 for line in list(open(sys.argv[1]))[-30:]:
     r = json.loads(line)
     print(r["iteration"], r["env_steps"], *[f"{k.split('/')[-1]}={r.get(k, float('nan')):.3f}" for k in keys])
+print("terrain levels by column:", " ".join(f"{k[len('terrain/level_'):]}={v:.2f}" for k, v in r.items()
+                                            if k.startswith("terrain/level_")))
 EOF

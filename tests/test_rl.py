@@ -296,6 +296,13 @@ def test_terrain_levels_travel_with_the_learner(tmp_path, capsys):
     init_counts = np.asarray(tr.terrain_counts(state))
     assert init_counts.shape == (L, T) and init_counts.sum() == 6
     assert not init_counts[cfg.env_config().max_init_level + 1:].any()  # initial levels only
+    from wbcl_jax.rl.train import terrain_level_metrics
+
+    assert tr.env.grid_type_names[2] == "stairs_up"
+    c = np.zeros((L, T), np.int64)
+    c[2, 2], c[6, 2], c[9, 5] = 1, 3, 2  # stairs up: one env at 2, three at 6; flat: two at 9
+    lm = terrain_level_metrics(c.tolist(), tr.env.grid_type_names)
+    assert lm == {"terrain/level_stairs_up": 5.0, "terrain/level_flat": 9.0}
     counts = np.zeros((L, T), np.int64)
     counts[7, 0], counts[8, T - 1], counts[5, 1 % T] = 3, 2, 1  # a run far up the curriculum
     learner = tr.learner_state(state)

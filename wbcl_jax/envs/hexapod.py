@@ -99,6 +99,9 @@ class HexapodEnv(Env):
         self.terrain = terrain.terrain_info(self.mj_model, self.spec.terrain_geom_id, grid)
         self.use_curriculum = config.terrain_curriculum and grid is not None
         names = (robot_lib.text(self.mj_model, "terrain_grid_types") or "").split()
+        # Column names for the logs (terrain/level_<name>); t<i> where the MJCF names none.
+        self.grid_type_names = tuple(names) if len(names) == self.terrain.grid_types else tuple(
+            f"t{i}" for i in range(self.terrain.grid_types))
         # Grid columns whose tiles stay flat at every level: the command curriculum's full ranges
         # apply there at any level (EnvConfig.rough_command_level).
         self._flat_types = tuple(i for i, n in enumerate(names) if n == "flat")

@@ -431,6 +431,15 @@ def start_from_learner(trainer: Trainer, init_from, fresh_commands: bool = False
     return state, meta, text, src
 
 
+def terrain_level_metrics(counts, names) -> dict[str, float]:
+    """Mean terrain level per grid column (``terrain/level_<name>``) from ``terrain_counts``: which
+    terrain holds the curriculum back, which the env's mean ``env/terrain_level`` hides."""
+    c = np.asarray(counts, np.float64)
+    lv = np.arange(c.shape[0])
+    n = c.sum(0)
+    return {f"terrain/level_{name}": float((lv * c[:, t]).sum() / n[t]) for t, name in enumerate(names) if n[t] > 0}
+
+
 def _mean_level(counts) -> float:
     c = np.asarray(counts, np.float64)
     return float((c.sum(1) * np.arange(c.shape[0])).sum() / max(c.sum(), 1))
@@ -537,6 +546,9 @@ def run(cfg: TrainConfig, out_dir, *, resume: bool = False, chunk_minutes: float
             m["perf/env_steps_per_s"] = cfg.steps_per_iteration / dt
             m["perf/iteration_s"] = dt
             if it % cfg.log_every == 0 or it == total:
+                counts = trainer.terrain_counts(state)
+                if counts is not None:
+                    m.update(terrain_level_metrics(counts, trainer.env.grid_type_names))
                 logger.log(it, env_steps(it), m)
             logger.advance()
             if not all(np.isfinite(v) for k, v in m.items() if k.startswith("loss/")):
