@@ -387,9 +387,8 @@ class HexapodEnv(Env):
 
         # Command resampling within an episode.
         resample_every = max(int(round(self.cfg.commands.resample_s / self.cfg.ctrl_dt)), 1)
-        cmd = jnp.where(step_i % resample_every == 0, self._sample_command(k_cmd, info["cmd_progress"], info["terrain_level"],
-                                                                              info["terrain_type"]),
-                        info["command"])
+        fresh_cmd = self._sample_command(k_cmd, info["cmd_progress"], info["terrain_level"], info["terrain_type"])
+        cmd = jnp.where(step_i % resample_every == 0, fresh_cmd, info["command"])
 
         obs_t = self._obs_state(data, cmd, action)
         obs_t = jnp.where(finite, obs_t, 0.0)
