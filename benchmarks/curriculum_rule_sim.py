@@ -12,10 +12,14 @@ import argparse
 
 import numpy as np
 
+from wbcl_jax.envs.config import CommandConfig
+
 
 def simulate(progress, gain, episodes, resample=3.0, still=0.15, T=20.0, dt=0.02, tile=6.0, seed=0):
     rng = np.random.default_rng(seed)
-    hi = np.array([1.0, 0.3, 1.0]) + progress * np.array([1.3, 0.3, 1.6])  # CommandConfig's start -> max
+    cc = CommandConfig()  # the env's ranges, start -> max as the command curriculum progresses
+    lo = np.array([cc.lin_x_start, cc.lin_y_start, cc.yaw_start])
+    hi = lo + progress * (np.array([cc.lin_x_max, cc.lin_y_max, cc.yaw_max]) - lo)
     steps, every = int(round(T / dt)), int(round(resample / dt))
     up = down_legacy = down_cmd = 0
     for _ in range(episodes):

@@ -176,11 +176,9 @@ def test_rough_air_cmd_was_trained_as_its_config_says_from_rough_air_est():
     before = json.loads((ROUGH_AIR_EST / "meta.json").read_text())
     assert meta["step"] > before["step"] and meta["env_steps"] > before["env_steps"]
 
-    def mean_level(m):
-        c = np.asarray(m["terrain_counts"], float)
-        return float((c.sum(axis=1) * np.arange(c.shape[0])).sum() / c.sum())
+    from wbcl_jax.rl.train import _mean_level
 
-    assert mean_level(meta) > mean_level(before) + 1.0
+    assert _mean_level(meta["terrain_counts"]) > _mean_level(before["terrain_counts"]) + 1.0
 
 
 def test_rough_air_est_was_trained_as_its_config_says_and_its_estimator_ignores_the_command():

@@ -104,7 +104,7 @@ class HexapodEnv(Env):
             f"t{i}" for i in range(self.terrain.grid_types))
         # Grid columns whose tiles stay flat at every level: the command curriculum's full ranges
         # apply there at any level (EnvConfig.rough_command_level).
-        self._flat_types = tuple(i for i, n in enumerate(names) if n == "flat")
+        self._flat_types = tuple(i for i, n in enumerate(self.grid_type_names) if n == "flat")
         self._default_pose = jnp.asarray(self.spec.default_pose, jnp.float32)
         self._kp0 = jnp.broadcast_to(jnp.asarray(self.follower.kp, jnp.float32), (18,))
         self._kd0 = jnp.broadcast_to(jnp.asarray(self.follower.kd, jnp.float32), (18,))
