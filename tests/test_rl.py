@@ -333,6 +333,69 @@ def test_terrain_levels_travel_with_the_learner(tmp_path, capsys):
     np.testing.assert_array_equal(tr.terrain_counts(other), init_counts)
 
 
+# ---------------------------------------------------------------------------- DAgger
+@pytest.fixture(scope="module")
+def dagger_trainer():
+    from wbcl_jax.rl.train import Trainer
+
+    return Trainer(config_lib.from_dict({**TINY, "student": {"dagger_fraction": 0.5}}))
+
+
+def test_dagger_envs_act_with_the_student(dagger_trainer, after_one):
+    """With student.dagger_fraction, the first envs take the student's deterministic action (what
+    deploys) and the rest the teacher's sample (PPO's behaviour policy)."""
+    from wbcl_jax.rl.policy import Policy
+
+    tr = dagger_trainer
+    assert tr.dagger_envs == 2  # 0.5 of 4 envs, a multiple of the 2 minibatches
+    state = after_one[0]  # trained parameters: the student and the teacher differ
+    pol = Policy(tr.cfg, state.params, state.normalizer, {})
+    obs = state.env_state.obs
+    key = jax.random.PRNGKey(3)
+    _, logits, raw, _, action = jax.jit(tr.rollout_actions)(state.params, state.normalizer, obs, key, jnp.arange(4))
+    student_a = jax.jit(jax.vmap(lambda o: pol.student(o)[0]))(obs)
+    teacher_sample = tr.nets.dist.postprocess(raw)
+    np.testing.assert_allclose(action[:2], student_a[:2], atol=1e-5)
+    np.testing.assert_allclose(action[2:], teacher_sample[2:], atol=1e-6)
+    assert not np.allclose(action[:2], teacher_sample[:2], atol=1e-3)
+    # no DAgger: every env samples from the teacher, the same draw
+    from wbcl_jax.rl.train import get_trainer
+
+    plain = get_trainer(config_lib.from_dict(TINY))
+    assert plain.dagger_envs == 0
+    _, _, raw0, _, action0 = jax.jit(plain.rollout_actions)(state.params, state.normalizer, obs, key, jnp.arange(4))
+    np.testing.assert_allclose(action0, teacher_sample, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_dagger_training_step(dagger_trainer):
+    """One training step with DAgger envs: PPO trains on the teacher's envs only (a minibatch of 1 env
+    here), the student and estimator on all; the log reports the DAgger envs under student/."""
+    tr = dagger_trainer
+    s0 = tr.init(shard=False)
+    s1, m = tr.compiled_step(s0)(s0)
+    m = {k: float(v) for k, v in m.items()}
+    assert all(np.isfinite(v) for v in m.values())
+    for k in ("tracking_lin_vel", "lin_vel_error", "terminated", "episodes"):
+        assert f"student/{k}" in m
+    assert 0.0 < m["student/tracking_lin_vel"] <= 1.0 and m["student/lin_vel_error"] > 0.0
+    changed = lambda a, b: not _leaves_equal(a, b)
+    assert changed(s0.params["student"], s1.params["student"]) and changed(s0.params["policy"], s1.params["policy"])
+
+
+def test_dagger_config_checked():
+    from wbcl_jax.rl.train import Trainer
+
+    with pytest.raises(ValueError, match="dagger_fraction"):
+        config_lib.from_dict({**TINY, "student": {"dagger_fraction": 1.0}})
+    with pytest.raises(ValueError, match="dagger_fraction"):
+        config_lib.from_dict({**TINY, "student": {"dagger_fraction": -0.1}})
+    with pytest.raises(ValueError, match="no latent"):
+        Trainer(config_lib.from_dict({**TINY, "networks": {"method": "e2e"}, "student": {"dagger_fraction": 0.5}}))
+    with pytest.raises(ValueError, match="leaves no env for PPO"):
+        Trainer(config_lib.from_dict({**TINY, "student": {"dagger_fraction": 0.9}}))
+
+
 # ---------------------------------------------------------------------------- config
 def test_config_unknown_key_is_an_error(tmp_path):
     bad = dict(TINY, ppo={"learning_rat": 1e-3})

@@ -42,6 +42,15 @@ class StudentConfig:
     latent_coef: float = 1.0  # |z_hat - sg(z)|^2
     action_coef: float = 1.0  # |pi_b(o, z_hat) - sg(pi_b(o, z))|^2 on the action means: act like the teacher
     max_grad_norm: float = 1.0
+    # DAgger (Lee et al. 2020, the paper's teacher-student reference): this fraction of the envs act
+    # with the student's deterministic action during the rollout, so the student is also trained on
+    # the states it drives itself into; those envs feed the student and estimator losses only (they
+    # are off-policy for PPO). 0 = every env acts with the teacher (the checkpoints before 2026-12-23).
+    dagger_fraction: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.dagger_fraction < 1.0:
+            raise ValueError(f"student.dagger_fraction must be in [0, 1), got {self.dagger_fraction!r}")
 
 
 @dataclasses.dataclass(frozen=True)

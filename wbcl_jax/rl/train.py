@@ -56,6 +56,10 @@ class TrainState:
     iteration: jax.Array  # int32 ()
 
 
+# What the log shows of the DAgger envs (student/...): the student's own tracking and falls.
+DAGGER_METRICS = ("tracking_lin_vel", "tracking_ang_vel", "lin_vel_error", "terminated", "terrain_level")
+
+
 def make_follower(name: str, spec, wbc_config=None):
     if name == "pd":
         from wbcl_jax.follower import PDFollower
@@ -114,6 +118,15 @@ class Trainer:
         if self.local_envs % cfg.ppo.num_minibatches:
             raise ValueError(f"envs per device ({self.local_envs}) must be divisible by num_minibatches "
                              f"({cfg.ppo.num_minibatches})")
+        # DAgger envs: the first dagger_envs of each device's envs, a multiple of num_minibatches so
+        # that both the PPO envs and all envs split into equal minibatches.
+        nmb = cfg.ppo.num_minibatches
+        self.dagger_envs = int(round(cfg.student.dagger_fraction * self.local_envs / nmb)) * nmb
+        if self.dagger_envs and not self.nets.cfg.uses_latent:
+            raise ValueError("student.dagger_fraction > 0 needs a student: this network config has no latent "
+                             "(end-to-end), so the teacher is what deploys")
+        if self.dagger_envs >= self.local_envs:
+            raise ValueError(f"student.dagger_fraction {cfg.student.dagger_fraction} leaves no env for PPO")
         if self.n_devices == 1:
             self.mesh = None
             self.step = jax.jit(functools.partial(self._step, axis_name=None), donate_argnums=())
@@ -203,6 +216,23 @@ class Trainer:
         return run
 
     # ------------------------------------------------------------------ the step
+    def rollout_actions(self, params, norm, obs, key, env_ids):
+        """The rollout's actions for one step: the teacher samples (PPO's behaviour policy) in every env
+        but the first ``dagger_envs``, which take the student's deterministic action (DAgger). Returns
+        (obs with e_hat, the teacher's logits, its raw sample and log-prob, the action sent to the env)."""
+        nets, D = self.nets, self.dagger_envs
+        e_hat = estimate_to_features(nets.estimate_raw(norm, params["estimator"], obs))
+        obs_in = dict(obs, e_hat=e_hat)
+        logits = nets.teacher_logits(norm, params["policy"], obs_in)
+        keys = jax.vmap(jax.random.fold_in, (None, 0))(key, env_ids)
+        raw = jax.vmap(nets.dist.sample_no_postprocessing)(logits, keys)
+        action = nets.dist.postprocess(raw)
+        if D:  # the student's raw sample and log-prob are never read: PPO skips these envs
+            sub = jax.tree_util.tree_map(lambda x: x[:D], obs_in)
+            student_a = nets.dist.mode(nets.student_logits(norm, params["policy"], params["student"], sub))
+            action = action.at[:D].set(student_a)
+        return obs_in, logits, raw, nets.dist.log_prob(logits, raw), action
+
     def _step(self, state: TrainState, axis_name=None):
         cfg, nets, env = self.cfg, self.nets, self.env
         E, T = self.local_envs, cfg.unroll_length
@@ -227,14 +257,10 @@ class Trainer:
         params, norm = state.params, state.normalizer
 
         # ---------------- rollout
+        D = self.dagger_envs  # envs [0, D) act with the student (DAgger), [D, E) with the teacher (PPO)
+
         def act(env_state, key):
-            obs = env_state.obs
-            e_hat = estimate_to_features(nets.estimate_raw(norm, params["estimator"], obs))
-            obs_in = dict(obs, e_hat=e_hat)
-            logits = nets.teacher_logits(norm, params["policy"], obs_in)
-            keys = jax.vmap(jax.random.fold_in, (None, 0))(key, env_ids)
-            raw = jax.vmap(nets.dist.sample_no_postprocessing)(logits, keys)
-            return obs_in, logits, raw, nets.dist.log_prob(logits, raw), nets.dist.postprocess(raw)
+            return self.rollout_actions(params, norm, env_state.obs, key, env_ids)
 
         def unroll(carry, key):
             env_state, ep_ret, ep_len = carry
@@ -250,14 +276,25 @@ class Trainer:
                 next_observation={"critic": nxt.obs["critic"]},
                 extras={"policy_extras": {"raw_action": raw, "log_prob": log_prob, "distribution_params": logits},
                         "state_extras": {"truncation": nxt.info["truncation"]}})
-            step_metrics = {k: jnp.sum(v) for k, v in nxt.metrics.items()}
-            step_metrics["reward"] = jnp.sum(nxt.reward)
+            # env/ metrics and the command curriculum read the teacher's (PPO) envs; student/ the DAgger envs
+            step_metrics = {k: jnp.sum(v[D:]) for k, v in nxt.metrics.items()}
+            step_metrics["reward"] = jnp.sum(nxt.reward[D:])
+            if D:
+                ep_stats = (jnp.sum((done * ep_ret)[D:]), jnp.sum((done * ep_len)[D:]), jnp.sum(done[D:]))
+                step_metrics.update({f"dagger/{k}": jnp.sum(nxt.metrics[k][:D]) for k in DAGGER_METRICS})
+                step_metrics["dagger/episodes"] = jnp.sum(done[:D])
             return (nxt, ep_ret * (1 - done), ep_len * (1 - done)), (tr, step_metrics, ep_stats)
 
         (env_state, ep_return, ep_length), (data, step_metrics, ep_stats) = jax.lax.scan(
             unroll, (env_state, state.ep_return, state.ep_length), jax.random.split(k_roll, T))
-        n_samples = psum(jnp.asarray(E * T, jnp.float32))
-        env_metrics = {k: psum(jnp.sum(v)) / n_samples for k, v in step_metrics.items()}
+        n_samples = psum(jnp.asarray((E - D) * T, jnp.float32))
+        env_metrics = {k: psum(jnp.sum(v)) / n_samples for k, v in step_metrics.items() if not k.startswith("dagger/")}
+        student_metrics = {}
+        if D:
+            n_dagger = psum(jnp.asarray(D * T, jnp.float32))
+            student_metrics = {k.removeprefix("dagger/"): psum(jnp.sum(v)) / n_dagger
+                               for k, v in step_metrics.items() if k.startswith("dagger/")}
+            student_metrics["episodes"] = student_metrics["episodes"] * n_dagger  # a count, not a rate
         n_eps = psum(jnp.sum(ep_stats[2]))
         env_metrics["episodes"] = n_eps
         env_metrics["episode_return"] = psum(jnp.sum(ep_stats[0])) / jnp.maximum(n_eps, 1)
@@ -278,8 +315,8 @@ class Trainer:
             has_aux=True)
         pc = cfg.ppo
 
-        def minibatch(carry, mb):
-            params, opt_state, key = carry
+        def minibatch(carry, mb_aux):
+            (mb, aux_obs), (params, opt_state, key) = mb_aux, carry
             key, k_loss = jax.random.split(key)
             ppo_params = losses.PPONetworkParams(policy=params["policy"], value=params["value"])
             (_, m), ppo_params, ppo_os = ppo_update(ppo_params, norm, mb, k_loss, optimizer_state=opt_state["ppo"])
@@ -294,7 +331,7 @@ class Trainer:
             m["learning_rate"] = lr
             params = dict(params, policy=ppo_params.policy, value=ppo_params.value)
             opt_state = dict(opt_state, ppo=ppo_os)
-            flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), mb.observation)
+            flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), aux_obs)
             if "student" in params:
                 (_, sm), sp, sos = student_update(params["student"], params["policy"], norm, flat,
                                                   optimizer_state=opt_state["student"])
@@ -305,13 +342,21 @@ class Trainer:
             m.update({k: pmean(v) for k, v in em.items()})
             return (params, opt_state, key), m
 
+        nmb = pc.num_minibatches
+        ppo_data = jax.tree_util.tree_map(lambda x: x[D:], data) if D else data
+
         def epoch(carry, _):
             params, opt_state, key = carry
             key, k_perm = jax.random.split(key)
-            perm = jax.random.permutation(jax.random.fold_in(k_perm, dev), E)
-            mbs = jax.tree_util.tree_map(
-                lambda x: x[perm].reshape((pc.num_minibatches, E // pc.num_minibatches) + x.shape[1:]), data)
-            return jax.lax.scan(minibatch, (params, opt_state, key), mbs)
+            perm = jax.random.permutation(jax.random.fold_in(k_perm, dev), E - D)
+            mbs = jax.tree_util.tree_map(lambda x: x[perm].reshape((nmb, (E - D) // nmb) + x.shape[1:]), ppo_data)
+            if D:  # the student and estimator minibatches draw from every env, the DAgger ones included
+                perm_all = jax.random.permutation(jax.random.fold_in(jax.random.fold_in(k_perm, dev), 1), E)
+                aux = jax.tree_util.tree_map(lambda x: x[perm_all].reshape((nmb, E // nmb) + x.shape[1:]),
+                                             data.observation)
+            else:
+                aux = mbs.observation
+            return jax.lax.scan(minibatch, (params, opt_state, key), (mbs, aux))
 
         (params, opt_state, _), loss_metrics = jax.lax.scan(
             epoch, (state.params, state.opt_state, k_sgd), None, length=pc.num_epochs)
@@ -323,6 +368,7 @@ class Trainer:
         cur = self.schedule(iteration, env_metrics["tracking_lin_vel"], state.curriculum)
         metrics = {**{f"env/{k}": v for k, v in env_metrics.items()},
                    **{f"loss/{k}": v for k, v in loss_metrics.items()},
+                   **{f"student/{k}": v for k, v in student_metrics.items()},
                    "curriculum/penalty_scale": state.curriculum["penalty_scale"],
                    "curriculum/cmd_progress": state.curriculum["cmd_progress"]}
         new = TrainState(params=params, opt_state=opt_state, normalizer=norm, curriculum=cur, env_state=env_state,
