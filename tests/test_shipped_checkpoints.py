@@ -21,27 +21,31 @@ FLAT_STIFF_START = REPO / "checkpoints" / "flat_stiff_start"
 ROUGH_AIR = REPO / "checkpoints" / "rough_air"
 ROUGH_AIR_EST = REPO / "checkpoints" / "rough_air_est"
 ROUGH_AIR_CMD = REPO / "checkpoints" / "rough_air_cmd"
+ROUGH_AIR_DAGGER = REPO / "checkpoints" / "rough_air_dagger"
 E2E = REPO / "checkpoints" / "e2e"
 RMA = REPO / "checkpoints" / "rma"
 
 
 @pytest.mark.parametrize("path", [FLAT_PD, FLAT_WBC_FT, FLAT_STIFF, FLAT_STIFF_FT, FLAT_STIFF_START, ROUGH_AIR,
-                                  ROUGH_AIR_EST, ROUGH_AIR_CMD], ids=lambda p: p.name)
+                                  ROUGH_AIR_EST, ROUGH_AIR_CMD, ROUGH_AIR_DAGGER], ids=lambda p: p.name)
 def test_shipped_checkpoint_records_its_origin(path):
     meta = json.loads((path / "meta.json").read_text())
     assert meta["kind"] == "learner" and meta["config"]["name"] in ("flat", "flat_pd", "flat_stiff", "flat_stiff_start",
-                                                                          "rough_stiff_air", "rough_air_cmd")
+                                                                          "rough_stiff_air", "rough_air_cmd",
+                                                                          "rough_air_dagger")
     assert meta["env_steps"] > 50_000_000 and meta["git_revision"]
     from wbcl_jax.rl.policy import Policy
 
     pol = Policy.from_checkpoint(path)
     assert pol.cfg.networks.method == "wbcl" and pol.history_length == 32
     # trained before the option existed (no key in meta): loaded as trained, the estimator reading the command
-    hidden = path in (ROUGH_AIR_EST, ROUGH_AIR_CMD)
+    hidden = path in (ROUGH_AIR_EST, ROUGH_AIR_CMD, ROUGH_AIR_DAGGER)
     assert ("estimator_sees_command" in meta["config"]["networks"]) == hidden
     assert pol.cfg.networks.estimator_sees_command == (not hidden)
     env = pol.cfg.env_config()
-    if path == ROUGH_AIR_CMD:  # the terrain curriculum's rules of 2026-12-23, written in its meta
+    # DAgger envs (student.dagger_fraction) only in rough_air_dagger; older metas lack the key (0: none)
+    assert pol.cfg.student.dagger_fraction == (0.25 if path == ROUGH_AIR_DAGGER else 0.0)
+    if path in (ROUGH_AIR_CMD, ROUGH_AIR_DAGGER):  # the terrain curriculum's rules of 2026-12-23, in the meta
         assert (meta["config"]["env"]["terrain_demotion"], meta["config"]["env"]["rough_command_level"]) == ("commanded", 2)
         assert (env.terrain_demotion, env.rough_command_level) == ("commanded", 2)
     else:  # ... the others ran legged_gym's demotion with commands grown on every tile
@@ -181,6 +185,24 @@ def test_rough_air_cmd_was_trained_as_its_config_says_from_rough_air_est():
     assert _mean_level(meta["terrain_counts"]) > _mean_level(before["terrain_counts"]) + 1.0
 
 
+def test_rough_air_dagger_was_trained_as_its_config_says_from_rough_air_cmd():
+    """rough_air_dagger: rough_air_cmd continued one chunk with its own config, then with
+    experiments/rough_air_dagger.json (a quarter of the envs driven by the student, DAgger)."""
+    from wbcl_jax.rl import config as config_lib
+
+    meta = json.loads((ROUGH_AIR_DAGGER / "meta.json").read_text())
+    cfg = config_lib.load(REPO / "experiments" / "rough_air_dagger.json")
+    shipped = config_lib.from_dict({**meta["config"], "log_every": cfg.log_every,
+                                    "keep_checkpoints": cfg.keep_checkpoints})
+    assert shipped == cfg
+    before = json.loads((ROUGH_AIR_CMD / "meta.json").read_text())
+    assert meta["step"] > before["step"] and meta["env_steps"] > before["env_steps"]
+    log = [json.loads(line) for line in (ROUGH_AIR_DAGGER / "metrics.jsonl").read_text().splitlines()]
+    dagger = [r for r in log if "student/tracking_lin_vel" in r]  # the chunks with DAgger envs log them
+    assert dagger and all(r["iteration"] > before["step"] for r in dagger)
+    assert meta["step"] - 5 < log[-1]["iteration"] <= meta["step"]  # logged every 5 iterations
+
+
 def test_rough_air_est_was_trained_as_its_config_says_and_its_estimator_ignores_the_command():
     """rough_air_est: rough_air continued with rough_stiff_air.json --set networks.estimator_sees_command=false
     --set estimator.velocity_coef=10, which is experiments/rough_stiff_air_est.json; its pi_e reads no command."""
@@ -223,15 +245,25 @@ def test_rough_air_est_sets_off_from_a_standing_zero_command_and_tracks_near_it(
 
 
 @pytest.mark.slow
-def test_rough_air_cmd_climbs_the_20_degree_ramp():
-    """rough_air_cmd (rough_air_est + 295 GPU iterations on the terrain curriculum of 2026-12-23): 0.5 m/s
-    up the slope course's 20 deg ramp (foot at x ~0.9 m) under the deployment follower, unsteered, 9 s:
-    it climbs without falling (measured at XLA's default optimisation: x 4.35 m, 1.20 m up; rough_air_est
-    the same way: x 2.78 m, 0.64 m up)."""
-    log, h = _deploy_flat_stiff(ROUGH_AIR_CMD, (0.5, 0.0, 0.0), duration=9.0, scene="slope")
+def test_rough_air_dagger_climbs_the_20_degree_ramp():
+    """rough_air_dagger (rough_air_cmd + 529 GPU iterations, 410 of them with DAgger envs): 0.5 m/s up the
+    slope course's 20 deg ramp (foot at x ~0.9 m) under the deployment follower, unsteered, 9 s: it climbs
+    without falling (measured at XLA's default optimisation: x 4.42 m, 1.24 m up; rough_air_cmd the same
+    way: 4.35 / 1.20, rough_air_est 2.78 / 0.64)."""
+    log, h = _deploy_flat_stiff(ROUGH_AIR_DAGGER, (0.5, 0.0, 0.0), duration=9.0, scene="slope")
     assert not log.fell
     assert log.base_pos[-1, 0] > 3.5, log.base_pos[-1]
     assert log.base_pos[-1, 2] - log.base_pos[0, 2] > 0.9  # tan(20 deg) x the ~3 m of ramp climbed
+    _assert_no_torque_hazard(h)
+
+
+@pytest.mark.slow
+def test_rough_air_dagger_sets_off_at_a_low_command():
+    """The student trained on its own states (DAgger) walks at 0.3 m/s from 0.5 s standing, where
+    rough_air_cmd's student stands (measured the same way: 0.38 m/s; rough_air_cmd 0.001 m/s)."""
+    log, h = _deploy_flat_stiff(ROUGH_AIR_DAGGER, lambda t: (0.0 if t < 0.5 else 0.3, 0.0, 0.0), duration=6.0)
+    assert not log.fell
+    assert 0.2 < _mean_vx(log, start_s=3.0) < 0.45
     _assert_no_torque_hazard(h)
 
 
