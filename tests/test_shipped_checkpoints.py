@@ -246,7 +246,7 @@ def test_rough_air_est_sets_off_from_a_standing_zero_command_and_tracks_near_it(
 
 @pytest.mark.slow
 def test_rough_air_dagger_climbs_the_20_degree_ramp():
-    """rough_air_dagger (rough_air_cmd + 529 GPU iterations, 410 of them with DAgger envs): 0.5 m/s up the
+    """rough_air_dagger (rough_air_cmd + 529 GPU iterations, 411 of them with DAgger envs): 0.5 m/s up the
     slope course's 20 deg ramp (foot at x ~0.9 m) under the deployment follower, unsteered, 9 s: it climbs
     without falling (measured at XLA's default optimisation: x 4.42 m, 1.24 m up; rough_air_cmd the same
     way: 4.35 / 1.20, rough_air_est 2.78 / 0.64)."""
