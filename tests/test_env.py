@@ -60,6 +60,10 @@ def test_pd_follower_stands_for_2s(flat_fns):
     assert np.all(np.isfinite(np.asarray(metrics["energy"])))
     # Standing: every foot down, so no air time is running (the optional feet_air_time term).
     assert np.asarray(s.info["contact"]).all() and not np.asarray(s.info["feet_air_time"]).any()
+    # ... and no foot moves, so feet_clearance (computed even at weight 0) charges next to nothing
+    assert np.all(np.abs(np.asarray(s.metrics["feet_clearance"])) < 0.05), s.metrics["feet_clearance"]
+    feet = np.asarray(robot.robot_spec(robot.load_model("flat")).foot_site_ids)
+    np.testing.assert_allclose(s.info["foot_xy"], np.asarray(s.pipeline_state.site_xpos)[:, feet, :2], atol=1e-6)
 
 
 def test_mjx_matches_mujoco_c_on_the_same_controls():
@@ -193,6 +197,25 @@ def test_total_reward_uses_the_papers_weights_and_penalty_curriculum():
     assert float(full) == pytest.approx(5.5 * 0.02 - 0.0008 * 0.02 * 100)
     none = rewards.total_reward(terms, w, 0.02, 0.0, ("energy",))
     assert float(none) == pytest.approx(5.5 * 0.02)
+
+
+def test_feet_clearance_charges_feet_moving_low():
+    """Feet moving sideways below the target height pay (height deficit / target)^2 x speed; feet that
+    stay put, or move at or above the target, pay nothing."""
+    dt, target = 0.02, 0.05
+    xy0 = jnp.zeros((6, 2))
+    moved = xy0.at[0, 0].set(0.01)  # foot 0 moves 1 cm in a step: 0.5 m/s
+    still = rewards.feet_clearance(jnp.zeros(6), xy0, xy0, dt=dt, target=target)
+    assert float(still) == 0.0  # a loaded stance foot that holds
+    slide = rewards.feet_clearance(jnp.zeros(6), moved, xy0, dt=dt, target=target)
+    assert float(slide) == pytest.approx(-0.5)  # on the ground: the full speed
+    half = rewards.feet_clearance(jnp.full(6, 0.025), moved, xy0, dt=dt, target=target)
+    assert float(half) == pytest.approx(-0.5 * 0.25)
+    high = rewards.feet_clearance(jnp.full(6, 0.06), moved, xy0, dt=dt, target=target)
+    assert float(high) == 0.0
+    assert EnvConfig().reward_weights["feet_clearance"] == 0.0  # off by default
+    with pytest.raises(ValueError, match="clearance_target"):
+        EnvConfig(clearance_target=0.0)
 
 
 def test_feet_air_time_pays_swings_longer_than_the_target():

@@ -17,7 +17,8 @@ PAPER_REWARD_WEIGHTS = {
 # Terms beyond the paper's Table II, off (weight 0) by default so the paper's rewards stay the default.
 # feet_air_time (legged_gym's): pays each foot's swing time minus air_time_target at touch-down, so
 # low commands are walked with steps rather than by sliding the feet (docs/training.md).
-EXTRA_REWARD_WEIGHTS = {"feet_air_time": 0.0}
+# feet_clearance: penalises feet moving sideways below clearance_target (scuffing swings, sliding stances).
+EXTRA_REWARD_WEIGHTS = {"feet_air_time": 0.0, "feet_clearance": 0.0}
 # Terms the reward curriculum scales (penalties start small, reach the paper's weights).
 PENALTY_TERMS = ("joint_motion", "energy", "lin_vel_z", "action_rate", "action_jerk")
 
@@ -71,6 +72,7 @@ class EnvConfig:
     reward_weights: dict = dataclasses.field(default_factory=lambda: {**PAPER_REWARD_WEIGHTS, **EXTRA_REWARD_WEIGHTS})
     tracking_sigma: float = 0.25  # g(x) = exp(-|x|^2 / sigma)
     air_time_target: float = 0.2  # s, feet_air_time's break-even swing (legged_gym: 0.5; design.md)
+    clearance_target: float = 0.05  # m of sole height above the terrain at which feet_clearance stops charging
     commands: CommandConfig = CommandConfig()
     randomization: RandomizationConfig = RandomizationConfig()
     safety: SafetyConfig = SafetyConfig()
@@ -98,6 +100,8 @@ class EnvConfig:
             raise ValueError(f"reward_weights: unknown terms {sorted(unknown)}; known {sorted(known)}")
         if self.air_time_target < 0:
             raise ValueError(f"air_time_target must be >= 0, got {self.air_time_target}")
+        if not self.clearance_target > 0:
+            raise ValueError(f"clearance_target must be > 0, got {self.clearance_target}")
         if self.ctrl_dt <= 0 or self.episode_length <= 0 or self.history_length < 1:
             raise ValueError("ctrl_dt, episode_length and history_length must be positive")
         if self.terrain_demotion not in ("commanded", "legged_gym"):

@@ -50,7 +50,7 @@ PRIV_SIZE = 76
 EST_SIZE = 10
 METRIC_KEYS = (
     "tracking_lin_vel", "tracking_ang_vel", "joint_motion", "energy", "lin_vel_z", "action_rate",
-    "action_jerk", "feet_air_time", "hazard_slip", "hazard_torque", "hazard_collision", "max_slip", "max_torque",
+    "action_jerk", "feet_air_time", "feet_clearance", "hazard_slip", "hazard_torque", "hazard_collision", "max_slip", "max_torque",
     "terminated", "nonfinite", "terrain_level", "lin_vel_error", "follower_fallback", "follower_iterations",
 )
 
@@ -245,6 +245,7 @@ class HexapodEnv(Env):
             "hazards": safety.init_hazards(jnp.zeros((6, 2)), contact),
             "contact": contact,
             "feet_air_time": jnp.zeros(6),
+            "foot_xy": data.site_xpos[self.spec.foot_site_ids, :2],  # feet_clearance's foot speed
             "truncation": jnp.zeros(()),
             "episode_done": jnp.zeros(()),
         })
@@ -360,10 +361,14 @@ class HexapodEnv(Env):
         air_time, terms["feet_air_time"] = rewards_lib.feet_air_time(
             info["feet_air_time"], info["contact"], contact, cmd=info["command"], dt=self.cfg.ctrl_dt,
             target=self.cfg.air_time_target)
+        feet = data.site_xpos[self.spec.foot_site_ids]
+        foot_xy = feet[:, :2]
+        sole_height = feet[:, 2] - self.spec.foot_radius - terrain.height(self.terrain, self.mx.hfield_data, foot_xy)
+        terms["feet_clearance"] = rewards_lib.feet_clearance(sole_height, foot_xy, info["foot_xy"],
+                                                             dt=self.cfg.ctrl_dt, target=self.cfg.clearance_target)
         reward = rewards_lib.total_reward(terms, self.cfg.reward_weights, self.cfg.ctrl_dt,
                                           info["penalty_scale"], PENALTY_TERMS)
 
-        foot_xy = data.site_xpos[self.spec.foot_site_ids, :2]
         q = data.qpos[self.spec.qpos_adr]
         hazards, counts, slip = safety.update_hazards(
             info["hazards"], foot_xy=foot_xy, contact=contact, tau_abs_max=tau_abs_max, q=q,
@@ -398,7 +403,7 @@ class HexapodEnv(Env):
             "last_actions": jnp.stack([action, last[0], last[1]]),
             "last_qvel": data.qvel, "last_tau": tau, "follower_state": fstate, "hazards": hazards,
             "truncation": truncated.astype(jnp.float32), "history": history, "contact": contact,
-            "feet_air_time": air_time, "cmd_travel": cmd_travel,
+            "feet_air_time": air_time, "foot_xy": foot_xy, "cmd_travel": cmd_travel,
             "episode_done": done.astype(jnp.float32),
         })
         obs = self._observations(data, info, contact, history)

@@ -1,4 +1,4 @@
-"""The paper's Table II reward terms and one optional extra, each a pure function of arrays (positive = good)."""
+"""The paper's Table II reward terms and two optional extras, each a pure function of arrays (positive = good)."""
 
 from __future__ import annotations
 
@@ -55,3 +55,16 @@ def feet_air_time(air_time, last_contact, contact, *, cmd, dt: float, target: fl
     term = jnp.sum(jnp.where(landing, air_time - target, 0.0))
     term = jnp.where(jnp.linalg.norm(cmd[:2]) > min_command, term, 0.0)
     return jnp.where(down, 0.0, air_time + dt), term
+
+
+def feet_clearance(foot_height, foot_xy, last_foot_xy, *, dt: float, target: float):
+    """Penalty on feet moving sideways close to the ground: -sum_f (max(target - h_f, 0) / target)^2 |v_xy,f|.
+
+    ``foot_height`` (6,) is each sole's height above the terrain under it, ``foot_xy`` / ``last_foot_xy``
+    (6, 2) the feet now and one policy step ago. Every foot counts, in contact or not: a loaded foot
+    that stays put costs nothing, one that slides costs its speed, and a swing foot pays for skimming
+    the ground (the scuffing re-steps that the slip hazard counts; docs/results.md) until it is
+    ``target`` up. In m/s; 0 for a gait that lifts its feet."""
+    speed = jnp.linalg.norm(foot_xy - last_foot_xy, axis=-1) / dt
+    low = jnp.clip((target - foot_height) / target, 0.0, 1.0)
+    return -jnp.sum(jnp.square(low) * speed)
