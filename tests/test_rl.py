@@ -369,8 +369,9 @@ def test_dagger_envs_act_with_the_student(dagger_trainer, after_one):
 
 @pytest.mark.slow
 def test_dagger_training_step(dagger_trainer):
-    """One training step with DAgger envs: PPO trains on the teacher's envs only (a minibatch of 1 env
-    here), the student and estimator on all; the log reports the DAgger envs under student/."""
+    """One training step with DAgger envs compiles and runs with its split minibatches (PPO's over the
+    2 teacher envs, a minibatch of 1 env; the student's and estimator's over all 4), updates the policy
+    and the student, and logs the DAgger envs under student/."""
     tr = dagger_trainer
     s0 = tr.init(shard=False)
     s1, m = tr.compiled_step(s0)(s0)
