@@ -466,6 +466,15 @@ def test_experiment_configs_load():
     assert cmd.env_config().terrain_demotion == "commanded" == EnvConfig().terrain_demotion
     assert cmd.env_config().rough_command_level == 2 == EnvConfig().rough_command_level
     assert replace(cmd, name=est.name, env=est.env) == est
+    # rough_air_dagger: rough_air_cmd with DAgger envs; the next runs from it change one thing each
+    dag = config_lib.load(REPO / "experiments" / "rough_air_dagger.json")
+    assert dag.student.dagger_fraction == 0.25 and replace(dag, name=cmd.name, student=cmd.student) == cmd
+    clear = config_lib.load(REPO / "experiments" / "rough_air_clear.json")
+    assert clear.env_config().reward_weights["feet_clearance"] == 0.5
+    assert replace(clear, name=dag.name, env=dag.env) == dag
+    cap = config_lib.load(REPO / "experiments" / "rough_air_cap20.json")
+    assert cap.follower_config().torque_cap == 20.0 and dag.follower_config().torque_cap is None
+    assert replace(cap, name=dag.name, wbc=dag.wbc) == dag
 
 
 # ---------------------------------------------------------------------------- CLI end to end
