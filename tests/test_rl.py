@@ -380,6 +380,7 @@ def test_dagger_training_step(dagger_trainer):
     for k in ("tracking_lin_vel", "lin_vel_error", "terminated", "episodes"):
         assert f"student/{k}" in m
     assert 0.0 < m["student/tracking_lin_vel"] <= 1.0 and m["student/lin_vel_error"] > 0.0
+    assert m["student/episodes"] >= 0 and float(m["student/episodes"]).is_integer()  # a count of episodes
     changed = lambda a, b: not _leaves_equal(a, b)
     assert changed(s0.params["student"], s1.params["student"]) and changed(s0.params["policy"], s1.params["policy"])
 

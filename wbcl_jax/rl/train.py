@@ -293,8 +293,8 @@ class Trainer:
         if D:
             n_dagger = psum(jnp.asarray(D * T, jnp.float32))
             student_metrics = {k.removeprefix("dagger/"): psum(jnp.sum(v)) / n_dagger
-                               for k, v in step_metrics.items() if k.startswith("dagger/")}
-            student_metrics["episodes"] = student_metrics["episodes"] * n_dagger  # a count, not a rate
+                               for k, v in step_metrics.items() if k.startswith("dagger/") and k != "dagger/episodes"}
+            student_metrics["episodes"] = psum(jnp.sum(step_metrics["dagger/episodes"]))  # a count, not a rate
         n_eps = psum(jnp.sum(ep_stats[2]))
         env_metrics["episodes"] = n_eps
         env_metrics["episode_return"] = psum(jnp.sum(ep_stats[0])) / jnp.maximum(n_eps, 1)
