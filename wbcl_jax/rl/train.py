@@ -269,32 +269,30 @@ class Trainer:
             done = nxt.done
             ep_ret = ep_ret + nxt.reward
             ep_len = ep_len + 1
-            ep_stats = (jnp.sum(done * ep_ret), jnp.sum(done * ep_len), jnp.sum(done))
+            # env/ metrics, episode stats and the command curriculum read the teacher's (PPO) envs [D:];
+            # student/ metrics the DAgger envs [:D]
+            ep_stats = (jnp.sum((done * ep_ret)[D:]), jnp.sum((done * ep_len)[D:]), jnp.sum(done[D:]))
             tr = brax_types.Transition(
                 observation=obs_in, action=action, reward=nxt.reward, discount=1.0 - done,
                 # Brax's loss bootstraps from next_observation[-1] through the value net only.
                 next_observation={"critic": nxt.obs["critic"]},
                 extras={"policy_extras": {"raw_action": raw, "log_prob": log_prob, "distribution_params": logits},
                         "state_extras": {"truncation": nxt.info["truncation"]}})
-            # env/ metrics and the command curriculum read the teacher's (PPO) envs; student/ the DAgger envs
             step_metrics = {k: jnp.sum(v[D:]) for k, v in nxt.metrics.items()}
             step_metrics["reward"] = jnp.sum(nxt.reward[D:])
-            if D:
-                ep_stats = (jnp.sum((done * ep_ret)[D:]), jnp.sum((done * ep_len)[D:]), jnp.sum(done[D:]))
-                step_metrics.update({f"dagger/{k}": jnp.sum(nxt.metrics[k][:D]) for k in DAGGER_METRICS})
-                step_metrics["dagger/episodes"] = jnp.sum(done[:D])
-            return (nxt, ep_ret * (1 - done), ep_len * (1 - done)), (tr, step_metrics, ep_stats)
+            dagger_metrics = ({**{k: jnp.sum(nxt.metrics[k][:D]) for k in DAGGER_METRICS}, "episodes": jnp.sum(done[:D])}
+                              if D else {})
+            return (nxt, ep_ret * (1 - done), ep_len * (1 - done)), (tr, step_metrics, dagger_metrics, ep_stats)
 
-        (env_state, ep_return, ep_length), (data, step_metrics, ep_stats) = jax.lax.scan(
+        (env_state, ep_return, ep_length), (data, step_metrics, dagger_metrics, ep_stats) = jax.lax.scan(
             unroll, (env_state, state.ep_return, state.ep_length), jax.random.split(k_roll, T))
         n_samples = psum(jnp.asarray((E - D) * T, jnp.float32))
-        env_metrics = {k: psum(jnp.sum(v)) / n_samples for k, v in step_metrics.items() if not k.startswith("dagger/")}
+        env_metrics = {k: psum(jnp.sum(v)) / n_samples for k, v in step_metrics.items()}
         student_metrics = {}
         if D:
             n_dagger = psum(jnp.asarray(D * T, jnp.float32))
-            student_metrics = {k.removeprefix("dagger/"): psum(jnp.sum(v)) / n_dagger
-                               for k, v in step_metrics.items() if k.startswith("dagger/") and k != "dagger/episodes"}
-            student_metrics["episodes"] = psum(jnp.sum(step_metrics["dagger/episodes"]))  # a count, not a rate
+            student_metrics = {k: psum(jnp.sum(v)) / n_dagger for k, v in dagger_metrics.items() if k != "episodes"}
+            student_metrics["episodes"] = psum(jnp.sum(dagger_metrics["episodes"]))  # a count, not a rate
         n_eps = psum(jnp.sum(ep_stats[2]))
         env_metrics["episodes"] = n_eps
         env_metrics["episode_return"] = psum(jnp.sum(ep_stats[0])) / jnp.maximum(n_eps, 1)
