@@ -56,7 +56,30 @@ def test_slip_several_per_trial_and_swing_motion_ignored():
     log = make_log(1.0)
     log.foot_contact[:, 2] = False
     log.foot_pos[:, 2, 0] += np.linspace(0, 0.2, len(log))
-    assert M.hazard_counts(log) == {"slip": 0, "torque": 0, "collision": 0}
+    assert M.hazard_counts(log) == {"slip": 0, "torque": 0, "collision": 0, "slip_loaded": 0}
+
+
+def test_loaded_slip_needs_a_contact_force():
+    """The loaded count: a foot sliding 5 cm under load is one; the same foot inside the 5 mm band but
+    unloaded (a scuffing re-step) is a band slip only; a 4 ms load drop-out mid-slide ends that stance."""
+    log = sliding_foot(1.0, [(0.2, 0.8, 0.05)])
+    assert M.hazard_counts(log)["slip_loaded"] == 0  # make_log's feet carry no force
+    force = log.foot_force.copy()
+    force[:, 0, 2] = np.where(log.foot_contact[:, 0], 80.0, 0.0)
+    log.foot_force = force
+    c = M.hazard_counts(log)
+    assert c["slip"] == 1 and c["slip_loaded"] == 1
+    # Unloaded from 0.4 to 0.6 s (the foot hovers in the band while it moves on): the 5 cm now
+    # splits into two loaded phases of under 4 cm each.
+    m = (log.t >= 0.4) & (log.t < 0.6)
+    force[m, 0, 2] = 0.0
+    log.foot_force = force
+    c = M.hazard_counts(log)
+    assert c["slip"] == 1 and c["slip_loaded"] == 0
+    # 3 N is under the 5 N threshold: not loaded.
+    force[:, 0, 2] = np.where(log.foot_contact[:, 0], 3.0, 0.0)
+    log.foot_force = force
+    assert M.hazard_counts(log)["slip_loaded"] == 0
 
 
 def test_torque_hazards_rising_edges_at_policy_rate():

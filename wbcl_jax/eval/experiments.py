@@ -340,7 +340,7 @@ def run_table(opts: EvalOptions) -> Result:
                    "slope_success": float(np.mean([r["success"] for r in course["slope"]])),
                    "stairs_success": float(np.mean([r["success"] for r in course["stairs"]])),
                    "trials": n}
-            for k in ("slip", "collision", "torque"):
+            for k in ("slip", "collision", "torque", "slip_loaded"):
                 tot = int(sum(r[f"hazard_{k}"] for r in trials))
                 row[f"hazard_{k}"] = tot
                 row[f"hazard_{k}_per_trial"] = tot / len(trials)
@@ -350,8 +350,8 @@ def run_table(opts: EvalOptions) -> Result:
         runner.close()
     cols = [("method", "method"), ("highest_linear_mps", "max linear (m/s)"), ("highest_yaw_radps", "max yaw (rad/s)"),
             ("slope_success", "slopes"), ("stairs_success", "stairs"), ("hazard_slip", "slippage"),
-            ("hazard_collision", "collision"), ("hazard_torque", "torque"), ("falls", "falls"), ("trials", "trials"),
-            ("checkpoint", "checkpoint")]
+            ("hazard_collision", "collision"), ("hazard_torque", "torque"), ("hazard_slip_loaded", "loaded slips"),
+            ("falls", "falls"), ("trials", "trials"), ("checkpoint", "checkpoint")]
     res = Result("table", "Table IV: motion and safety (simulation)", cols, rows, runner.records,
                  checkpoints=ckpts, skipped=skipped)
     res.notes = [
@@ -363,7 +363,9 @@ def run_table(opts: EvalOptions) -> Result:
         f"hazards are counted up to the goal)" + (
             f"; steered by the operator (heading held towards the centre line, yaw rate within "
             f"+-{opts.operator.max_yaw_rate:g} rad/s)" if opts.operator is not None else "; not steered"),
-        f"hazards: totals over the {2 * n} slope and stairs trials (per-trial means in the CSV)",
+        f"hazards: totals over the {2 * n} slope and stairs trials (per-trial means in the CSV); slippage counts a "
+        f"foot within {opts.metric.safety.contact_distance * 1e3:g} mm of the terrain as in contact (the training "
+        f"rule), loaded slips only one also pushed by more than {opts.metric.loaded_force:g} N",
     ]
     res.plots["table_speed"] = functools.partial(_plot_ramps, ramps, opts.metric)
     return res

@@ -29,6 +29,11 @@ class MetricConfig:
     rise_fraction: float = 0.9  # rise time: first time the speed reaches this share of the command
     speed_smooth_s: float = 0.5  # centred moving average for the highest speed reached
     speed_tolerance: float = 0.2  # highest speed counts only where |v - cmd| <= tol * |cmd|
+    # The "loaded" slip count: a foot is in contact only while the terrain also pushes on it with
+    # more than this (N, norm of the contact force). The training rule (a 5 mm band) also counts
+    # a foot that scuffs an unloaded re-step inside the band; 5 N is ~2 % of the robot's weight,
+    # well above MuJoCo's force noise on a foot at rest and well below a stance foot's ~50-100 N.
+    loaded_force: float = 5.0
 
 
 DEFAULT = MetricConfig()
@@ -101,7 +106,7 @@ def _hazard_scan(cfg: SafetyConfig):
 
 
 def hazard_events(log, joint_range: np.ndarray | None = None, cfg: MetricConfig = DEFAULT) -> dict:
-    """Per policy period: times (W,) and the new hazards {slip, torque, collision} (W,) of each period.
+    """Per policy period: times (W,) and the new hazards {slip, torque, collision, slip_loaded} (W,) of each period.
 
     The counter starts from the first tick; the log is then cut into whole periods of
     ``hazard_period_s`` (a partial last one is dropped), each one step of the training hazard
@@ -117,7 +122,7 @@ def hazard_events(log, joint_range: np.ndarray | None = None, cfg: MetricConfig 
     W = T // n
     if W == 0:
         z = np.zeros(0)
-        return {"t": z, "slip": z, "torque": z, "collision": z, "slip_distance": np.zeros((0, 6))}
+        return {"t": z, "slip": z, "slip_loaded": z, "torque": z, "collision": z, "slip_distance": np.zeros((0, 6))}
     starts = np.arange(W) * n
     last = starts + n - 1
     tau_max = np.maximum.reduceat(np.abs(np.asarray(log.tau, float)[:W * n]), starts, axis=0)
@@ -135,13 +140,23 @@ def hazard_events(log, joint_range: np.ndarray | None = None, cfg: MetricConfig 
     for k in ("slip", "torque", "collision"):
         out[k] = np.asarray(counts[f"hazard_{k}"])[:W]
     out["slip_distance"] = np.asarray(slip)[:W]
+    # The same counter with contact = in the band and loaded: a lifted-but-close foot starts a new
+    # stance when it is loaded again, so a scuffing re-step is not a slip; a loaded foot sliding is.
+    force = np.linalg.norm(np.asarray(log.foot_force, float), axis=-1)
+    loaded = con & (force > cfg.loaded_force)
+    counts_l, _ = _hazard_scan(cfg.safety)(pos[0].astype(f32), loaded[0], pad(pos[last]).astype(f32),
+                                           pad(loaded[last]), pad(tau_max).astype(f32), pad(q).astype(f32),
+                                           jr.astype(f32))
+    out["slip_loaded"] = np.asarray(counts_l["hazard_slip"])[:W]
     return out
 
 
 def hazard_counts(log, joint_range: np.ndarray | None = None, cfg: MetricConfig = DEFAULT) -> dict[str, int]:
-    """Hazards of one trial: {slip, torque, collision} counts (rising edges, several per trial possible)."""
+    """Hazards of one trial: {slip, torque, collision, slip_loaded} counts (rising edges, several per trial
+    possible). ``slip`` is the training rule (contact = within 5 mm), ``slip_loaded`` the same rule with
+    contact also requiring ``cfg.loaded_force`` (docs/results.md)."""
     ev = hazard_events(log, joint_range, cfg)
-    return {k: int(round(float(np.sum(ev[k])))) for k in ("slip", "torque", "collision")}
+    return {k: int(round(float(np.sum(ev[k])))) for k in ("slip", "torque", "collision", "slip_loaded")}
 
 
 # ---------------------------------------------------------------------------- strides
