@@ -586,11 +586,12 @@ def test_config_file_errors(tmp_path, spec):
 
 
 # ---------------------------------------------------------------------------- monitor
-def _truth(t, foot_xy, contact, q):
+def _truth(t, foot_xy, contact, q, fz=0.0):
     z3 = np.zeros(3)
     fp = np.concatenate([foot_xy, np.zeros((6, 1))], axis=1)
-    return Truth(t, z3, np.array([1.0, 0, 0, 0]), np.eye(3), z3, z3, z3, q, np.zeros(18), fp, contact,
-                 np.zeros((6, 3)), 0.1)
+    force = np.zeros((6, 3))
+    force[:, 2] = fz
+    return Truth(t, z3, np.array([1.0, 0, 0, 0]), np.eye(3), z3, z3, z3, q, np.zeros(18), fp, contact, force, 0.1)
 
 
 def test_monitor_counts_rising_edges_per_policy_window(spec):
@@ -614,6 +615,7 @@ def test_monitor_counts_rising_edges_per_policy_window(spec):
             mon.update(_truth(0.04 + 0.02 * w + 0.002 * i, xy2, c, q2), tau + 25.0 * np.eye(18)[0])
     s = mon.summary()
     assert s["hazard_slip"] == 1 and s["hazard_collision"] == 1 and s["hazard_torque"] == 2
+    assert s["hazard_slip_loaded"] == 0  # no contact force on the feet: the loaded rule sees no stance
     assert s["max_slip"] == pytest.approx(0.05, abs=1e-6) and s["max_torque"] == pytest.approx(25.0)
     assert s["windows"] == 5
     # A new stance phase (lift-off, touch-down elsewhere) and another 5 cm slide count again.
@@ -623,6 +625,13 @@ def test_monitor_counts_rising_edges_per_policy_window(spec):
         for i in range(10):
             mon.update(_truth(0.1, xy_, cc, q2), tau)
     assert mon.counts["hazard_slip"] >= 2
+    # The same slide with 80 N on the feet is a loaded slip as well.
+    mon = SafetyMonitor(spec)
+    mon.reset(_truth(0.0, xy, c, q, fz=80.0))
+    for w, xy_ in enumerate((xy, xy2)):
+        for i in range(10):
+            mon.update(_truth(0.02 * w + 0.002 * i, xy_, c, q, fz=80.0), tau)
+    assert mon.counts["hazard_slip"] == 1 and mon.counts["hazard_slip_loaded"] == 1
 
 
 def test_monitor_on_the_plant(spec):

@@ -294,8 +294,7 @@ def test_hazards_match_the_deploy_monitor():
     log = run_episode(Kicker(), "low_friction", np.zeros(3), 0.5, monitor=SafetyMonitor(spec))
     mine = M.hazard_counts(log)
     assert mine["torque"] >= 5 and mine["slip"] >= 1  # the kicks make feet slide on mu 0.1
-    assert {k: mine[k] for k in ("slip", "torque", "collision")} == \
-        {k: int(log.hazards[f"hazard_{k}"]) for k in ("slip", "torque", "collision")}
+    assert mine == {k: int(log.hazards[f"hazard_{k}"]) for k in ("slip", "torque", "collision", "slip_loaded")}
     assert 0 <= mine["slip_loaded"] <= mine["slip"]  # the loaded rule only drops band contacts
 
 

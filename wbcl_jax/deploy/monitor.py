@@ -6,7 +6,9 @@ its touch-down point, |tau| > 20 N m on a joint, a joint within 0.01 rad of its 
 each on its rising edge. The env evaluates them once per policy step (20 ms) with the largest
 |tau| over that step's follower calls; the monitor does the same over windows of ``hazard_dt``
 (default 20 ms = 10 follower ticks), so counts are comparable with training's. Contact is the
-env's ground-truth rule (lowest foot point within 5 mm of the terrain).
+env's ground-truth rule (lowest foot point within 5 mm of the terrain). ``hazard_slip_loaded`` runs the
+same slip counter with contact also needing ``loaded_force`` N of contact force on the foot (the
+evaluation's "loaded slips", docs/results.md), which only the plant can tell.
 
 The timing report gives p50 / p99 / max wall time of the controller per follower tick, of the
 follower part alone, and of the policy ticks (when the controller reports them in its info), and
@@ -21,8 +23,9 @@ import math
 import numpy as np
 
 from wbcl_jax.envs.config import SafetyConfig
+from wbcl_jax.envs.safety import LOADED_FORCE
 
-HAZARD_KEYS = ("hazard_slip", "hazard_torque", "hazard_collision")
+HAZARD_KEYS = ("hazard_slip", "hazard_torque", "hazard_collision", "hazard_slip_loaded")
 _JITTED: dict = {}
 
 
@@ -30,7 +33,7 @@ class SafetyMonitor:
     """Counts hazards online; pass it to ``run_episode(monitor=...)``."""
 
     def __init__(self, spec, safety: SafetyConfig = SafetyConfig(), hazard_dt: float = 0.02,
-                 control_dt: float = 0.002):
+                 control_dt: float = 0.002, loaded_force: float = LOADED_FORCE):
         import jax
         import jax.numpy as jnp
 
@@ -41,6 +44,7 @@ class SafetyMonitor:
             raise ValueError(f"hazard_dt {hazard_dt} must be a whole multiple of control_dt {control_dt}")
         self.window = int(round(ratio))
         self.cfg = safety
+        self.loaded_force = float(loaded_force)
         key = (safety, tuple(map(tuple, np.asarray(spec.joint_range).tolist())))
         if key not in _JITTED:  # one compile per hazard definition and robot, shared by all monitors
             _JITTED[key] = (jax.jit(safety_lib.init_hazards), jax.jit(functools.partial(
@@ -59,7 +63,13 @@ class SafetyMonitor:
 
     def reset(self, truth) -> None:
         self.reset_counts()
-        self._h = self._init(np.asarray(truth.foot_pos[:, :2], np.float32), np.asarray(truth.foot_contact))
+        xy = np.asarray(truth.foot_pos[:, :2], np.float32)
+        self._h = self._init(xy, np.asarray(truth.foot_contact))
+        self._hl = self._init(xy, self._loaded(truth))
+
+    def _loaded(self, truth) -> np.ndarray:
+        force = np.linalg.norm(np.asarray(truth.foot_force, float), axis=-1)
+        return np.asarray(truth.foot_contact, bool) & (force > self.loaded_force)
 
     def update(self, truth, tau) -> None:
         """One follower tick: ``truth`` the state the tick started from, ``tau`` the torques applied in it."""
@@ -67,10 +77,13 @@ class SafetyMonitor:
         self._n += 1
         if self._n < self.window:
             return
-        self._h, counts, slip = self._update(self._h, foot_xy=np.asarray(truth.foot_pos[:, :2], np.float32),
-                                             contact=np.asarray(truth.foot_contact),
-                                             tau_abs_max=np.asarray(self._tau_max, np.float32),
-                                             q=np.asarray(truth.q, np.float32))
+        xy, tau_max, q = (np.asarray(truth.foot_pos[:, :2], np.float32), np.asarray(self._tau_max, np.float32),
+                          np.asarray(truth.q, np.float32))
+        self._h, counts, slip = self._update(self._h, foot_xy=xy, contact=np.asarray(truth.foot_contact),
+                                             tau_abs_max=tau_max, q=q)
+        self._hl, counts_l, _ = self._update(self._hl, foot_xy=xy, contact=self._loaded(truth),
+                                             tau_abs_max=tau_max, q=q)
+        counts = {**counts, "hazard_slip_loaded": counts_l["hazard_slip"]}
         for k in HAZARD_KEYS:
             c = int(round(float(counts[k])))
             if c:
@@ -119,7 +132,8 @@ def format_report(log, control_dt: float = 0.002) -> str:
                  + (f", FELL at t = {log.fall_time:.2f} s" if log.fell else ", no fall"))
     if log.hazards:
         h = log.hazards
-        lines.append(f"hazards: slip {h['hazard_slip']}, torque {h['hazard_torque']}, "
+        lines.append(f"hazards: slip {h['hazard_slip']} ({h.get('hazard_slip_loaded', 0)} loaded), "
+                     f"torque {h['hazard_torque']}, "
                      f"joint limit {h['hazard_collision']}  (max slip {100 * h['max_slip']:.1f} cm, "
                      f"max |tau| {h['max_torque']:.1f} N m, {h['windows']} windows)")
     rep = timing_report(log, control_dt)

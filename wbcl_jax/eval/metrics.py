@@ -13,6 +13,7 @@ import functools
 import numpy as np
 
 from wbcl_jax.envs.config import SafetyConfig
+from wbcl_jax.envs.safety import LOADED_FORCE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,9 +32,8 @@ class MetricConfig:
     speed_tolerance: float = 0.2  # highest speed counts only where |v - cmd| <= tol * |cmd|
     # The "loaded" slip count: a foot is in contact only while the terrain also pushes on it with
     # more than this (N, norm of the contact force). The training rule (a 5 mm band) also counts
-    # a foot that scuffs an unloaded re-step inside the band; 5 N is ~2 % of the robot's weight,
-    # well above MuJoCo's force noise on a foot at rest and well below a stance foot's ~50-100 N.
-    loaded_force: float = 5.0
+    # a foot that scuffs an unloaded re-step inside the band.
+    loaded_force: float = LOADED_FORCE
 
 
 DEFAULT = MetricConfig()
