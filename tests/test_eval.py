@@ -134,7 +134,7 @@ def test_table_rows_and_columns(evaluated, ckpts):
     rows = _csv(out / "table.csv")
     assert [r["method"] for r in rows] == ["ours", "e2e", "rma"]
     _finite(rows, ["highest_linear_mps", "highest_yaw_radps", "slope_success", "stairs_success", "hazard_slip",
-                   "hazard_collision", "hazard_torque", "hazard_slip_per_trial", "falls"])
+                   "hazard_collision", "hazard_torque", "hazard_slip_per_trial", "hazard_slip_loaded", "falls"])
     for r in rows:
         assert 0 <= float(r["slope_success"]) <= 1 and int(r["trials"]) == 1
         assert float(r["highest_linear_mps"]) >= 0 and int(r["hazard_slip"]) >= 0
@@ -155,7 +155,7 @@ def test_friction_rom_followers_rows(evaluated):
     out, stdout = evaluated
     fr = _csv(out / "friction.csv")
     assert [r["variant"] for r in fr] == ["T6 off", "mu estimated"]
-    _finite(fr, ["hazard_slip", "speed_mps", "strides"])
+    _finite(fr, ["hazard_slip", "hazard_slip_loaded", "speed_mps", "strides"])
     assert {"slip_mm", "step_length_m", "slip_mm_RF", "step_length_m_RF"} <= set(fr[0])
     rom = _csv(out / "rom.csv")
     assert [r["variant"] for r in rom] == ["ROM 15 deg"]
@@ -164,7 +164,9 @@ def test_friction_rom_followers_rows(evaluated):
     assert float(rom[0]["limit_lo_deg"]) == pytest.approx(-7.5) and float(rom[0]["limit_hi_deg"]) == pytest.approx(7.5)
     fo = _csv(out / "followers.csv")
     assert [r["follower"] for r in fo] == ["pd", "wbc"]
-    _finite(fo, ["steady_state_error_mps", "roll_range_rad", "hazard_collision", "hazard_torque", "hazard_slip"])
+    _finite(fo, ["steady_state_error_mps", "roll_range_rad", "hazard_collision", "hazard_torque", "hazard_slip",
+                 "hazard_slip_loaded"])
+    assert all(int(r["hazard_slip_loaded"]) <= int(r["hazard_slip"]) for r in fr + fo)
     assert {"rise_time_s", "slip_mm"} <= set(fo[0])
     eps = _csv(out / "followers_episodes.csv")
     assert [e["label"] for e in eps] == ["pd", "wbc"] and all(e["scene"] == "low_friction" for e in eps)

@@ -398,7 +398,8 @@ def run_friction(opts: EvalOptions) -> Result:
             row = {"variant": label, "slip_mm": _mean(s_all["slip"]) * 1e3, "step_length_m": _mean(s_all["step_length"]),
                    "slip_mm_RF": _mean(s_rf["slip"]) * 1e3, "step_length_m_RF": _mean(s_rf["step_length"]),
                    "strides": int(s_all["slip"].size), "hazard_slip": rec["hazard_slip"],
-                   "speed_mps": _mean_speed(log, start), "fell": rec["fell"]}
+                   "hazard_slip_loaded": rec["hazard_slip_loaded"], "speed_mps": _mean_speed(log, start),
+                   "fell": rec["fell"]}
             rec.update({k: row[k] for k in ("slip_mm", "step_length_m", "speed_mps")})
             rows.append(row)
             logs[label] = log
@@ -406,7 +407,8 @@ def run_friction(opts: EvalOptions) -> Result:
         runner.close()
     cols = [("variant", "F-T constraint"), ("slip_mm", "slip / stride (mm)"), ("step_length_m", "step length (m)"),
             ("slip_mm_RF", "RF slip (mm)"), ("step_length_m_RF", "RF step (m)"), ("strides", "strides"),
-            ("hazard_slip", "slip hazards"), ("speed_mps", "speed (m/s)"), ("fell", "fell")]
+            ("hazard_slip", "slip hazards"), ("hazard_slip_loaded", "loaded slips"), ("speed_mps", "speed (m/s)"),
+            ("fell", "fell")]
     res = Result("friction", "Foot-terrain constraint on low friction (mu 0.1)", cols, rows, runner.records,
                  checkpoints={"policy": _ckpt_label(ck)})
     res.notes = [f"one policy at {opts.walk_speed} m/s on low_friction for {d.friction} s; strides from t >= {start} s",
@@ -492,8 +494,8 @@ def run_followers(opts: EvalOptions) -> Result:
                    "steady_state_error_mps": M.steady_state_error(log, start_s=steady),
                    "roll_range_rad": M.roll_range(log, start_s=d.settle),
                    "hazard_collision": rec["hazard_collision"], "hazard_torque": rec["hazard_torque"],
-                   "hazard_slip": rec["hazard_slip"], "slip_mm": M.slip_per_stride_mm(log, opts.metric),
-                   "fell": rec["fell"]}
+                   "hazard_slip": rec["hazard_slip"], "hazard_slip_loaded": rec["hazard_slip_loaded"],
+                   "slip_mm": M.slip_per_stride_mm(log, opts.metric), "fell": rec["fell"]}
             rec.update({k: row[k] for k in ("rise_time_s", "steady_state_error_mps", "roll_range_rad")})
             rows.append(row)
             logs[label] = log
@@ -501,7 +503,8 @@ def run_followers(opts: EvalOptions) -> Result:
         runner.close()
     cols = [("follower", "follower"), ("rise_time_s", "rise time (s)"), ("steady_state_error_mps", "steady-state error (m/s)"),
             ("roll_range_rad", "roll range (rad)"), ("hazard_collision", "collisions"), ("hazard_torque", "torque"),
-            ("hazard_slip", "slips"), ("slip_mm", "slip / stride (mm)"), ("fell", "fell")]
+            ("hazard_slip", "slips"), ("hazard_slip_loaded", "loaded slips"), ("slip_mm", "slip / stride (mm)"),
+            ("fell", "fell")]
     res = Result("followers", "PD vs whole-body follower on low friction", cols, rows, runner.records,
                  checkpoints={"policy": _ckpt_label(ck)})
     res.notes = [f"same policy, {opts.walk_speed} m/s step at t = {d.settle} s on low_friction for {d.followers} s",
