@@ -22,8 +22,7 @@ import math
 
 import numpy as np
 
-from wbcl_jax.envs.config import SafetyConfig
-from wbcl_jax.envs.safety import LOADED_FORCE
+from wbcl_jax.envs.config import LOADED_FORCE, SafetyConfig
 
 HAZARD_KEYS = ("hazard_slip", "hazard_torque", "hazard_collision", "hazard_slip_loaded")
 _JITTED: dict = {}

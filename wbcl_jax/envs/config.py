@@ -51,6 +51,12 @@ class RandomizationConfig:
     init_joint_noise: float = 0.1  # rad
 
 
+# N: the evaluation's and the deploy monitor's "loaded slip" also needs this contact force on the foot
+# (the plant's; MJX training uses the distance rule alone). ~2 % of the robot's weight: above the
+# contact-force noise of a resting foot, far below a stance foot's 50-100 N (docs/design.md).
+LOADED_FORCE = 5.0
+
+
 @dataclasses.dataclass(frozen=True)
 class SafetyConfig:
     """Hazard definitions of the paper's Table IV."""

@@ -10,11 +10,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-# N: the evaluation's and the deploy monitor's "loaded slip" also needs this contact force on the foot
-# (the plant's; MJX training uses the distance rule alone). ~2 % of the robot's weight: above the
-# contact-force noise of a resting foot, far below a stance foot's 50-100 N (docs/design.md).
-LOADED_FORCE = 5.0
-
 
 @struct.dataclass
 class HazardState:

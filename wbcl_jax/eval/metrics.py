@@ -12,8 +12,7 @@ import functools
 
 import numpy as np
 
-from wbcl_jax.envs.config import SafetyConfig
-from wbcl_jax.envs.safety import LOADED_FORCE
+from wbcl_jax.envs.config import LOADED_FORCE, SafetyConfig
 
 
 @dataclasses.dataclass(frozen=True)
