@@ -133,8 +133,10 @@ def hazard_events(log, joint_range: np.ndarray | None = None, cfg: MetricConfig 
     P = 1 << max(0, (W - 1).bit_length())
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], P - W, axis=0)]) if P > W else a  # noqa: E731
     f32 = np.float32
-    counts, slip = _hazard_scan(cfg.safety)(pos[0].astype(f32), con[0], pad(pos[last]).astype(f32), pad(con[last]),
-                                            pad(tau_max).astype(f32), pad(q).astype(f32), jr.astype(f32))
+    xy0, xy, tau_p, q_p, jr32 = (pos[0].astype(f32), pad(pos[last]).astype(f32), pad(tau_max).astype(f32),
+                                 pad(q).astype(f32), jr.astype(f32))
+    scan = lambda c: _hazard_scan(cfg.safety)(xy0, c[0], xy, pad(c[last]), tau_p, q_p, jr32)  # noqa: E731
+    counts, slip = scan(con)
     out = {"t": t_all[last]}
     for k in ("slip", "torque", "collision"):
         out[k] = np.asarray(counts[f"hazard_{k}"])[:W]
@@ -143,10 +145,7 @@ def hazard_events(log, joint_range: np.ndarray | None = None, cfg: MetricConfig 
     # stance when it is loaded again, so a scuffing re-step is not a slip; a loaded foot sliding is.
     force = np.linalg.norm(np.asarray(log.foot_force, float), axis=-1)
     loaded = con & (force > cfg.loaded_force)
-    counts_l, _ = _hazard_scan(cfg.safety)(pos[0].astype(f32), loaded[0], pad(pos[last]).astype(f32),
-                                           pad(loaded[last]), pad(tau_max).astype(f32), pad(q).astype(f32),
-                                           jr.astype(f32))
-    out["slip_loaded"] = np.asarray(counts_l["hazard_slip"])[:W]
+    out["slip_loaded"] = np.asarray(scan(loaded)[0]["hazard_slip"])[:W]
     return out
 
 
