@@ -397,3 +397,43 @@ def test_config_validation():
         replace(EnvConfig(), colour="red")
     with pytest.raises(ValueError, match="multiple"):
         HexapodEnv(EnvConfig(ctrl_dt=0.0123))
+
+
+def test_terrain_type_weights_set_the_share_of_envs_per_grid_column():
+    from wbcl_jax.rl.train import reweighted_tile_counts
+
+    for bad in ({"stairs_up": -1.0}, {"stairs_up": float("nan")}, {"stairs_up": "3"}, ["stairs_up"]):
+        with pytest.raises(ValueError, match="terrain_type_weights"):
+            EnvConfig(scene="terrain_grid", terrain_type_weights=bad)
+    with pytest.raises(ValueError, match=r"unknown terrain types \['stair_up'\].*stairs_up"):
+        HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, terrain_type_weights={"stair_up": 2.0}))
+    zero = {n: 0.0 for n in ("smooth_slope", "rough_slope", "stairs_up", "stairs_down", "rough_flat", "flat")}
+    with pytest.raises(ValueError, match="every type weighs 0"):
+        HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, terrain_type_weights=zero))
+    # off the grid the weights do not apply (eval reuses training configs on other scenes)
+    assert HexapodEnv(EnvConfig(scene="flat", history_length=2, terrain_type_weights={"x": 1.0})).terrain_type_probs is None
+
+    env = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, terrain_type_weights={"stairs_up": 5.0, "flat": 0.0}))
+    np.testing.assert_allclose(env.terrain_type_probs, np.array([1, 1, 5, 1, 1, 0]) / 9)
+    uniform = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2))
+    keys = jax.random.split(jax.random.PRNGKey(3), 900)
+    lv, ty = (np.asarray(a) for a in jax.jit(jax.vmap(env.sample_tile))(keys))
+    share = np.bincount(ty, minlength=6) / ty.size
+    assert share[5] == 0 and abs(share[2] - 5 / 9) < 0.05 and abs(share[0] - 1 / 9) < 0.03
+    assert lv.min() == 0 and lv.max() == env.cfg.max_init_level
+    ulv, uty = (np.asarray(a) for a in jax.jit(jax.vmap(uniform.sample_tile))(keys))
+    assert abs(np.bincount(uty, minlength=6)[2] / uty.size - 1 / 6) < 0.04
+    np.testing.assert_array_equal(ulv, lv)  # the level draw is the same with or without weights
+
+    # a resumed run: 12 envs on two columns -> 10 envs by the weights, each column's levels kept
+    counts = np.zeros((10, 6), np.int64)
+    counts[7, 0], counts[8, 0], counts[2, 2], counts[4, 2] = 6, 2, 3, 1
+    p = np.array([1, 0, 3, 0, 0, 0]) / 4
+    out = reweighted_tile_counts(counts, p, 10, 3)
+    assert out.sum() == 10 and out[:, 1:2].sum() == 0 and out[:, 3:].sum() == 0
+    assert out[:, 2].sum() in (7, 8) and out[:, 0].sum() in (2, 3)
+    assert set(np.nonzero(out[:, 0])[0]) <= {7, 8} and set(np.nonzero(out[:, 2])[0]) <= {2, 4}
+    assert out[2, 2] > out[4, 2]
+    # a weighted column the run had no env on starts at the initial levels
+    out = reweighted_tile_counts(counts, np.array([0, 0, 0, 0, 0, 1.0]), 8, 3)
+    assert out[:, 5].sum() == 8 and set(np.nonzero(out[:, 5])[0]) <= {0, 1, 2, 3} and out[:4, 5].min() == 2

@@ -324,6 +324,13 @@ def test_terrain_levels_travel_with_the_learner(tmp_path, capsys):
     other_e = tr.from_learner(learner, terrain_counts=(2 * counts).tolist())
     c6 = np.asarray(tr.terrain_counts(other_e))
     assert c6.sum() == 6 and not c6[counts == 0].any()
+    # with terrain_type_weights the resumed envs follow the weights, each type keeping its levels
+    tr.env.terrain_type_probs = np.eye(T)[1 % T]  # every env on column 1, as {"t1": 1, others 0}
+    try:
+        weighted = np.asarray(tr.terrain_counts(tr.from_learner(learner, terrain_counts=counts.tolist())))
+    finally:
+        tr.env.terrain_type_probs = None
+    assert weighted[5, 1 % T] == 6 and weighted.sum() == 6
     # another grid: a warning, and the initial levels
     capsys.readouterr()
     other = tr.from_learner(learner, terrain_counts=[[1, 2], [3, 0]])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 # Table II of the paper: (weight, in units of the policy period dt). The reward is sum_i w_i dt r_i.
 PAPER_REWARD_WEIGHTS = {
@@ -84,6 +85,11 @@ class EnvConfig:
     safety: SafetyConfig = SafetyConfig()
     terrain_curriculum: bool = True  # used on the terrain_grid scene
     max_init_level: int = 3
+    # Share of envs per terrain-grid column, by the grid's type names ({"stairs_up": 3.0}; a type left
+    # out weighs 1): how a run spends more of its batch on the tiles it lags on (docs/design.md).
+    # Applies at reset and when a run resumes from a learner (Trainer.from_learner); ignored off the
+    # grid. None: every type alike (the uniform draw of runs before 2026-12-24).
+    terrain_type_weights: dict | None = None
     # Terrain demotion (design.md): "commanded" demotes a robot that fell or covered under half of
     # the displacement its commands asked for (integrated in the world frame along its own heading);
     # "legged_gym" (runs before 2026-12-23) demotes below half of |current command| x elapsed time,
@@ -116,6 +122,14 @@ class EnvConfig:
                                                      or not isinstance(self.rough_command_level, int)
                                                      or self.rough_command_level < 0):
             raise ValueError(f"rough_command_level must be an integer >= 0 or None, got {self.rough_command_level!r}")
+        if self.terrain_type_weights is not None:
+            w = self.terrain_type_weights
+            if not isinstance(w, dict) or not all(isinstance(k, str) for k in w):
+                raise ValueError(f"terrain_type_weights must map terrain type names to weights, got {w!r}")
+            bad = {k: v for k, v in w.items()
+                   if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0)}
+            if bad:
+                raise ValueError(f"terrain_type_weights: weights must be finite numbers >= 0, got {bad}")
         lo, hi = self.randomization.friction
         if not 0 < lo <= hi:
             raise ValueError(f"randomization.friction must satisfy 0 < lo <= hi, got {self.randomization.friction}")

@@ -105,6 +105,7 @@ class HexapodEnv(Env):
         # Grid columns whose tiles stay flat at every level: the command curriculum's full ranges
         # apply there at any level (EnvConfig.rough_command_level).
         self._flat_types = tuple(i for i, n in enumerate(self.grid_type_names) if n == "flat")
+        self.terrain_type_probs = self._type_probs(config.terrain_type_weights) if self.use_curriculum else None
         self._default_pose = jnp.asarray(self.spec.default_pose, jnp.float32)
         self._kp0 = jnp.broadcast_to(jnp.asarray(self.follower.kp, jnp.float32), (18,))
         self._kd0 = jnp.broadcast_to(jnp.asarray(self.follower.kd, jnp.float32), (18,))
@@ -116,6 +117,28 @@ class HexapodEnv(Env):
         self._trunk_corners = corners + self.mj_model.geom_pos[g]  # in the trunk frame
         foot_geoms = np.asarray(self.spec.foot_geom_ids)
         self._foot_geoms = foot_geoms
+
+    def _type_probs(self, weights: dict | None) -> np.ndarray | None:
+        """EnvConfig.terrain_type_weights as one probability per grid column (None: uniform)."""
+        if weights is None:
+            return None
+        unknown = sorted(set(weights) - set(self.grid_type_names))
+        if unknown:
+            raise ValueError(f"terrain_type_weights: unknown terrain types {unknown}; this grid has "
+                             f"{list(self.grid_type_names)}")
+        w = np.array([float(weights.get(n, 1.0)) for n in self.grid_type_names])
+        if not w.sum() > 0:
+            raise ValueError(f"terrain_type_weights: every type weighs 0 ({weights})")
+        return w / w.sum()
+
+    def sample_tile(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """A fresh episode's curriculum tile: a level up to max_init_level, a type by the type weights."""
+        k_level, k_type, _ = jax.random.split(rng, 3)  # reset's own split: its draws stay as before
+        level = jax.random.randint(k_level, (), 0, self.cfg.max_init_level + 1)
+        T = max(self.terrain.grid_types, 1)
+        if self.terrain_type_probs is None:
+            return level, jax.random.randint(k_type, (), 0, T)
+        return level, jax.random.choice(k_type, T, p=jnp.asarray(self.terrain_type_probs, jnp.float32))
 
     # ------------------------------------------------------------------ Brax Env API
     @property
@@ -185,9 +208,7 @@ class HexapodEnv(Env):
 
     # ------------------------------------------------------------------ reset
     def reset(self, rng: jax.Array) -> State:
-        k_level, k_type, _ = jax.random.split(rng, 3)
-        level = jax.random.randint(k_level, (), 0, self.cfg.max_init_level + 1)
-        ttype = jax.random.randint(k_type, (), 0, max(self.terrain.grid_types, 1))
+        level, ttype = self.sample_tile(rng)
         return self.reset_on_tile(rng, level, ttype)
 
     def reset_on_tile(self, rng: jax.Array, level: jax.Array, ttype: jax.Array) -> State:

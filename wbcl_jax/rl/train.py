@@ -417,6 +417,9 @@ class Trainer:
             return None
         E = self.cfg.num_envs
         gen = np.random.default_rng(seed)
+        probs = self.env.terrain_type_probs
+        if probs is not None:
+            counts = reweighted_tile_counts(counts, probs, E, self.env.cfg.max_init_level)
         flat = counts.ravel()
         if flat.sum() == E:
             tiles = gen.permutation(np.repeat(np.arange(flat.size), flat))
@@ -442,6 +445,23 @@ class Trainer:
     def abstract_state(self):
         """Shapes and dtypes of ``init()``'s state without running (or compiling) it: restore templates."""
         return jax.eval_shape(lambda: self.init(shard=False))
+
+
+def reweighted_tile_counts(counts: np.ndarray, type_probs: np.ndarray, num_envs: int,
+                           max_init_level: int) -> np.ndarray:
+    """``counts`` (levels x types) moved to ``num_envs`` envs whose types follow ``type_probs``, each
+    type keeping its own level histogram (the initial levels 0..max_init_level, evenly, for a type
+    ``counts`` has no env on). Largest-remainder rounding, so the total is exactly ``num_envs``."""
+    counts = np.asarray(counts, np.float64)
+    L = counts.shape[0]
+    per_type = counts.sum(0)
+    init = np.zeros(L)
+    init[:min(max_init_level, L - 1) + 1] = 1.0
+    hist = np.where(per_type > 0, counts / np.maximum(per_type, 1), (init / init.sum())[:, None])
+    quota = (hist * np.asarray(type_probs)[None, :] * num_envs).ravel()
+    out = np.floor(quota).astype(np.int64)
+    out[np.argsort(out - quota, kind="stable")[:num_envs - out.sum()]] += 1
+    return out.reshape(counts.shape)
 
 
 def restart_commands(learner: TrainState, curriculum) -> TrainState:
