@@ -491,7 +491,9 @@ def start_from_learner(trainer: Trainer, init_from, fresh_commands: bool = False
     state = trainer.from_learner(learner, terrain_counts=counts)
     carried = trainer.terrain_counts(state) if counts is not None else None
     text = (f"{src} (learner; fresh envs{'; commands from cmd_start' if fresh_commands else ''}"
-            + (f"; terrain levels carried, mean {_mean_level(carried):.2f}" if carried else "") + ")")
+            + (f"; terrain levels carried, mean {_mean_level(carried):.2f}" if carried else "")
+            + ("; envs per terrain type re-weighted" if carried and trainer.env.terrain_type_probs is not None else "")
+            + ")")
     return state, meta, text, src
 
 
