@@ -46,8 +46,13 @@ class SafetyMonitor:
         self.loaded_force = float(loaded_force)
         key = (safety, tuple(map(tuple, np.asarray(spec.joint_range).tolist())))
         if key not in _JITTED:  # one compile per hazard definition and robot, shared by all monitors
-            _JITTED[key] = (jax.jit(safety_lib.init_hazards), jax.jit(functools.partial(
-                safety_lib.update_hazards, joint_range=jnp.asarray(spec.joint_range, jnp.float32), cfg=safety)))
+            # One counter per contact rule (the band; the band and loaded), stacked: one call a window.
+            update = functools.partial(safety_lib.update_hazards,
+                                       joint_range=jnp.asarray(spec.joint_range, jnp.float32), cfg=safety)
+            _JITTED[key] = (jax.jit(jax.vmap(safety_lib.init_hazards, in_axes=(None, 0))),
+                            jax.jit(jax.vmap(lambda h, foot_xy, contact, tau_abs_max, q: update(
+                                h, foot_xy=foot_xy, contact=contact, tau_abs_max=tau_abs_max, q=q),
+                                in_axes=(0, None, 0, None, None))))
         self._init, self._update = _JITTED[key]
         self.reset_counts()
 
@@ -63,12 +68,13 @@ class SafetyMonitor:
     def reset(self, truth) -> None:
         self.reset_counts()
         xy = np.asarray(truth.foot_pos[:, :2], np.float32)
-        self._h = self._init(xy, np.asarray(truth.foot_contact))
-        self._hl = self._init(xy, self._loaded(truth))
+        self._h = self._init(xy, self._contacts(truth))
 
-    def _loaded(self, truth) -> np.ndarray:
+    def _contacts(self, truth) -> np.ndarray:
+        """(2, 6): contact by the band rule, and by the band rule with a loaded foot."""
+        band = np.asarray(truth.foot_contact, bool)
         force = np.linalg.norm(np.asarray(truth.foot_force, float), axis=-1)
-        return np.asarray(truth.foot_contact, bool) & (force > self.loaded_force)
+        return np.stack([band, band & (force > self.loaded_force)])
 
     def update(self, truth, tau) -> None:
         """One follower tick: ``truth`` the state the tick started from, ``tau`` the torques applied in it."""
@@ -78,11 +84,9 @@ class SafetyMonitor:
             return
         xy, tau_max, q = (np.asarray(truth.foot_pos[:, :2], np.float32), np.asarray(self._tau_max, np.float32),
                           np.asarray(truth.q, np.float32))
-        self._h, counts, slip = self._update(self._h, foot_xy=xy, contact=np.asarray(truth.foot_contact),
-                                             tau_abs_max=tau_max, q=q)
-        self._hl, counts_l, _ = self._update(self._hl, foot_xy=xy, contact=self._loaded(truth),
-                                             tau_abs_max=tau_max, q=q)
-        counts = {**counts, "hazard_slip_loaded": counts_l["hazard_slip"]}
+        self._h, both, slip = self._update(self._h, xy, self._contacts(truth), tau_max, q)
+        counts = {**{k: v[0] for k, v in both.items()}, "hazard_slip_loaded": both["hazard_slip"][1]}
+        slip = slip[0]
         for k in HAZARD_KEYS:
             c = int(round(float(counts[k])))
             if c:

@@ -101,7 +101,8 @@ def _hazard_scan(cfg: SafetyConfig):
 
         return jax.lax.scan(body, h0, (foot_xy, contact, tau_abs_max, q))[1]
 
-    return jax.jit(run)
+    # One counter per contact rule (leading axis of contact0 / contact), the rest shared: one scan.
+    return jax.jit(jax.vmap(run, in_axes=(None, 0, None, 0, None, None, None)))
 
 
 def hazard_events(log, joint_range: np.ndarray | None = None, cfg: MetricConfig = DEFAULT) -> dict:
@@ -135,17 +136,18 @@ def hazard_events(log, joint_range: np.ndarray | None = None, cfg: MetricConfig 
     f32 = np.float32
     xy0, xy, tau_p, q_p, jr32 = (pos[0].astype(f32), pad(pos[last]).astype(f32), pad(tau_max).astype(f32),
                                  pad(q).astype(f32), jr.astype(f32))
-    scan = lambda c: _hazard_scan(cfg.safety)(xy0, c[0], xy, pad(c[last]), tau_p, q_p, jr32)  # noqa: E731
-    counts, slip = scan(con)
+    # Two contact rules: the band (the training rule), and in the band and loaded, under which a
+    # lifted-but-close foot starts a new stance when it is loaded again, so a scuffing re-step is not
+    # a slip; a loaded foot sliding is.
+    force = np.linalg.norm(np.asarray(log.foot_force, float), axis=-1)
+    rules = np.stack([con, con & (force > cfg.loaded_force)])
+    counts, slip = _hazard_scan(cfg.safety)(xy0, rules[:, 0], xy, np.stack([pad(c[last]) for c in rules]),
+                                            tau_p, q_p, jr32)
     out = {"t": t_all[last]}
     for k in ("slip", "torque", "collision"):
-        out[k] = np.asarray(counts[f"hazard_{k}"])[:W]
-    out["slip_distance"] = np.asarray(slip)[:W]
-    # The same counter with contact = in the band and loaded: a lifted-but-close foot starts a new
-    # stance when it is loaded again, so a scuffing re-step is not a slip; a loaded foot sliding is.
-    force = np.linalg.norm(np.asarray(log.foot_force, float), axis=-1)
-    loaded = con & (force > cfg.loaded_force)
-    out["slip_loaded"] = np.asarray(scan(loaded)[0]["hazard_slip"])[:W]
+        out[k] = np.asarray(counts[f"hazard_{k}"][0])[:W]
+    out["slip_distance"] = np.asarray(slip[0])[:W]
+    out["slip_loaded"] = np.asarray(counts["hazard_slip"][1])[:W]
     return out
 
 
