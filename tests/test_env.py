@@ -434,6 +434,10 @@ def test_terrain_type_weights_set_the_share_of_envs_per_grid_column():
     assert out[:, 2].sum() in (7, 8) and out[:, 0].sum() in (2, 3)
     assert set(np.nonzero(out[:, 0])[0]) <= {7, 8} and set(np.nonzero(out[:, 2])[0]) <= {2, 4}
     assert out[2, 2] > out[4, 2]
+    # the types' shares hold within one env even when every column spreads over many levels
+    spread = np.full((10, 6), 50, np.int64)
+    out = reweighted_tile_counts(spread, np.array([1, 1, 3, 1, 1, 1]) / 8, 16, 3)
+    np.testing.assert_array_equal(out.sum(0), [2, 2, 6, 2, 2, 2])
     # a weighted column the run had no env on starts at the initial levels
     out = reweighted_tile_counts(counts, np.array([0, 0, 0, 0, 0, 1.0]), 8, 3)
     assert out[:, 5].sum() == 8 and set(np.nonzero(out[:, 5])[0]) <= {0, 1, 2, 3} and out[:4, 5].min() == 2

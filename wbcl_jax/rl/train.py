@@ -451,17 +451,22 @@ def reweighted_tile_counts(counts: np.ndarray, type_probs: np.ndarray, num_envs:
                            max_init_level: int) -> np.ndarray:
     """``counts`` (levels x types) moved to ``num_envs`` envs whose types follow ``type_probs``, each
     type keeping its own level histogram (the initial levels 0..max_init_level, evenly, for a type
-    ``counts`` has no env on). Largest-remainder rounding, so the total is exactly ``num_envs``."""
+    ``counts`` has no env on). Largest-remainder rounding twice, first of the types' shares, then of
+    each type's levels, so the types get their shares within one env and the total is ``num_envs``."""
+    def split(total: int, share: np.ndarray) -> np.ndarray:
+        quota = share / share.sum() * total
+        n = np.floor(quota).astype(np.int64)
+        n[np.argsort(n - quota, kind="stable")[:total - n.sum()]] += 1
+        return n
+
     counts = np.asarray(counts, np.float64)
     L = counts.shape[0]
-    per_type = counts.sum(0)
     init = np.zeros(L)
     init[:min(max_init_level, L - 1) + 1] = 1.0
-    hist = np.where(per_type > 0, counts / np.maximum(per_type, 1), (init / init.sum())[:, None])
-    quota = (hist * np.asarray(type_probs)[None, :] * num_envs).ravel()
-    out = np.floor(quota).astype(np.int64)
-    out[np.argsort(out - quota, kind="stable")[:num_envs - out.sum()]] += 1
-    return out.reshape(counts.shape)
+    out = np.zeros(counts.shape, np.int64)
+    for t, n_t in enumerate(split(num_envs, np.asarray(type_probs, np.float64))):
+        out[:, t] = split(int(n_t), counts[:, t] if counts[:, t].sum() > 0 else init)
+    return out
 
 
 def restart_commands(learner: TrainState, curriculum) -> TrainState:
