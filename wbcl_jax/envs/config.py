@@ -88,7 +88,7 @@ class EnvConfig:
     # Share of envs per terrain-grid column, by the grid's type names ({"stairs_up": 3.0}; a type left
     # out weighs 1): how a run spends more of its batch on the tiles it lags on (docs/design.md).
     # Applies at reset and when a run resumes from a learner (Trainer.from_learner); ignored off the
-    # grid. None: every type alike (the uniform draw of runs before 2026-12-24).
+    # grid. None: every type alike (the uniform draw, as every run before 2026-12-23).
     terrain_type_weights: dict | None = None
     # Terrain demotion (design.md): "commanded" demotes a robot that fell or covered under half of
     # the displacement its commands asked for (integrated in the world frame along its own heading);
