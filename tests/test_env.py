@@ -349,6 +349,16 @@ def test_terrain_curriculum_promotes_and_demotes():
     assert nxt(3, 0.5, travel=(0.9, 1.2)) == 2  # a third of it: demoted
     assert nxt(3, 1.2, travel=(0.9, 1.2), fell=True) == 2  # a fall demotes
     assert nxt(3, 3.5, fell=True) == 4  # ... unless it got past half a tile first
+    # "tracked" promotion: 1.2 of the 1.5 m asked (80 %) without a fall promotes; the default rule keeps it
+    tracked = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, terrain_promotion="tracked"))
+    assert nxt(3, 1.2, travel=(0.9, 1.2), e=tracked) == 4 and nxt(3, 1.2, travel=(0.9, 1.2)) == 3
+    assert nxt(3, 1.1, travel=(0.9, 1.2), e=tracked) == 3  # 73 %: stays
+    assert nxt(3, 1.2, travel=(0.9, 1.2), fell=True, e=tracked) == 2  # a fall does not count as tracking
+    assert nxt(3, 0.5, travel=(0.3, 0.4), e=tracked) == 3  # 0.5 m asked: under promotion_min_travel
+    assert nxt(3, 3.5, fell=True, e=tracked) == 4  # past half a tile still promotes
+    for bad in ({"terrain_promotion": "far"}, {"promotion_tracked": 0.0}, {"promotion_min_travel": -1.0}):
+        with pytest.raises(ValueError, match="promotion"):
+            EnvConfig(scene="terrain_grid", **bad)
 
 
 def test_commands_off_the_flat_tiles_keep_the_start_ranges_from_rough_command_level():

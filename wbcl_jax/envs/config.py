@@ -95,6 +95,13 @@ class EnvConfig:
     # "legged_gym" (runs before 2026-12-23) demotes below half of |current command| x elapsed time,
     # which demotes a perfect tracker whenever resampled commands turn back on themselves.
     terrain_demotion: str = "commanded"
+    # Terrain promotion: "half_tile" (legged_gym's) promotes a robot that ended over half a tile from its
+    # spawn; "tracked" also promotes one that did not fall and covered at least promotion_tracked of the
+    # displacement its commands asked for, when they asked for at least promotion_min_travel: commands
+    # that turn back on themselves ask for less than half a tile, so perfect trackers never rose (design.md).
+    terrain_promotion: str = "half_tile"
+    promotion_tracked: float = 0.8
+    promotion_min_travel: float = 1.0  # m
     # From this terrain level up, tiles other than the grid's flat ones draw commands from the command
     # curriculum's start ranges (CommandConfig.*_start), not its grown ones: full-speed turns on stairs
     # kept the levels down (design.md). None (runs before 2026-12-23): the grown ranges on every tile.
@@ -118,6 +125,11 @@ class EnvConfig:
             raise ValueError("ctrl_dt, episode_length and history_length must be positive")
         if self.terrain_demotion not in ("commanded", "legged_gym"):
             raise ValueError(f"terrain_demotion must be 'commanded' or 'legged_gym', got {self.terrain_demotion!r}")
+        if self.terrain_promotion not in ("half_tile", "tracked"):
+            raise ValueError(f"terrain_promotion must be 'half_tile' or 'tracked', got {self.terrain_promotion!r}")
+        if not 0 < self.promotion_tracked <= 1 or not self.promotion_min_travel > 0:
+            raise ValueError(f"promotion_tracked must be in (0, 1] and promotion_min_travel > 0, got "
+                             f"{self.promotion_tracked}, {self.promotion_min_travel}")
         if self.rough_command_level is not None and (isinstance(self.rough_command_level, bool)
                                                      or not isinstance(self.rough_command_level, int)
                                                      or self.rough_command_level < 0):

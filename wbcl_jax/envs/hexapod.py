@@ -445,11 +445,15 @@ class HexapodEnv(Env):
         return self._auto_reset(new, k_reset, terminated)
 
     def _next_level(self, info, data, fell):
-        """legged_gym's promotion (past half a tile); demotion per ``EnvConfig.terrain_demotion``."""
+        """Promotion per ``EnvConfig.terrain_promotion``; demotion per ``EnvConfig.terrain_demotion``."""
         if not self.use_curriculum:
             return info["terrain_level"]
         walked = jnp.linalg.norm(data.qpos[:2] - info["spawn_xy"])
         promote = walked > self.terrain.tile / 2
+        if self.cfg.terrain_promotion == "tracked":
+            asked = jnp.linalg.norm(info["cmd_travel"])
+            promote = promote | (~fell & (asked >= self.cfg.promotion_min_travel)
+                                 & (walked >= self.cfg.promotion_tracked * asked))
         if self.cfg.terrain_demotion == "legged_gym":
             t_ep = info["step"] * self.cfg.ctrl_dt
             demote = walked < 0.5 * jnp.linalg.norm(info["command"][:2]) * t_ep

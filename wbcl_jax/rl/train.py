@@ -160,7 +160,7 @@ class Trainer:
                               "linear": f"linear {c.cmd_start} -> 1.0 over {c.cmd_ramp_iters} iterations",
                               "fixed": f"fixed at {c.cmd_start}"}[c.cmd_mode]
                              + "; ranges grow to the env's max (2.3 m/s, 2.6 rad/s)"),
-            "terrain": (f"env-side on the terrain_grid scene: legged_gym promotion, '{e.terrain_demotion}' demotion; "
+            "terrain": (f"env-side on the terrain_grid scene: {'legged_gym' if e.terrain_promotion == 'half_tile' else e.terrain_promotion!r} promotion, '{e.terrain_demotion}' demotion; "
                         + ("commands grown on every tile" if e.rough_command_level is None else
                            f"start command ranges off the flat tiles from level {e.rough_command_level}")),
         }
