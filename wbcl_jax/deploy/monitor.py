@@ -54,6 +54,7 @@ class SafetyMonitor:
                                 h, foot_xy=foot_xy, contact=contact, tau_abs_max=tau_abs_max, q=q),
                                 in_axes=(0, None, 0, None, None))))
         self._init, self._update = _JITTED[key]
+        self._contact_rules = safety_lib.contact_rules
         self.reset_counts()
 
     def reset_counts(self):
@@ -71,10 +72,7 @@ class SafetyMonitor:
         self._h = self._init(xy, self._contacts(truth))
 
     def _contacts(self, truth) -> np.ndarray:
-        """(2, 6): contact by the band rule, and by the band rule with a loaded foot."""
-        band = np.asarray(truth.foot_contact, bool)
-        force = np.linalg.norm(np.asarray(truth.foot_force, float), axis=-1)
-        return np.stack([band, band & (force > self.loaded_force)])
+        return self._contact_rules(truth.foot_contact, truth.foot_force, self.loaded_force)
 
     def update(self, truth, tau) -> None:
         """One follower tick: ``truth`` the state the tick started from, ``tau`` the torques applied in it."""

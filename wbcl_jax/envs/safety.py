@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -18,6 +19,15 @@ class HazardState:
     slip_flagged: jax.Array  # (6,) bool, this stance phase already counted
     torque_over: jax.Array  # (18,) bool, last step over the torque threshold
     at_limit: jax.Array  # (18,) bool
+
+
+def contact_rules(band, foot_force, loaded_force: float) -> np.ndarray:
+    """The two contact rules the evaluation and the deploy monitor count slips under, stacked on a new
+    leading axis: the band rule (``band``, the training one) and the band rule with a loaded foot (contact
+    force norm over ``loaded_force``). ``band`` (..., 6), ``foot_force`` (..., 6, 3) -> (2, ..., 6)."""
+    band = np.asarray(band, bool)
+    force = np.linalg.norm(np.asarray(foot_force, float), axis=-1)
+    return np.stack([band, band & (force > loaded_force)])
 
 
 def init_hazards(foot_xy: jax.Array, contact: jax.Array) -> HazardState:

@@ -139,8 +139,9 @@ def hazard_events(log, joint_range: np.ndarray | None = None, cfg: MetricConfig 
     # Two contact rules: the band (the training rule), and in the band and loaded, under which a
     # lifted-but-close foot starts a new stance when it is loaded again, so a scuffing re-step is not
     # a slip; a loaded foot sliding is.
-    force = np.linalg.norm(np.asarray(log.foot_force, float), axis=-1)
-    rules = np.stack([con, con & (force > cfg.loaded_force)])
+    from wbcl_jax.envs import safety  # jax-importing, so here rather than at module level
+
+    rules = safety.contact_rules(con, log.foot_force, cfg.loaded_force)
     counts, slip = _hazard_scan(cfg.safety)(xy0, rules[:, 0], xy, np.stack([pad(c[last]) for c in rules]),
                                             tau_p, q_p, jr32)
     out = {"t": t_all[last]}
