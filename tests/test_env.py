@@ -359,6 +359,30 @@ def test_terrain_curriculum_promotes_and_demotes():
     for bad in ({"terrain_promotion": "far"}, {"promotion_tracked": 0.0}, {"promotion_min_travel": -1.0}):
         with pytest.raises(ValueError, match="promotion"):
             EnvConfig(scene="terrain_grid", **bad)
+    # tile_exit_ends_episode: over half a tile from the spawn ends the episode; only on the grid, only when on
+    exits = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, tile_exit_ends_episode=True))
+    left = lambda e, walked: bool(e._left_tile({"spawn_xy": jnp.zeros(2)}, D((0.0, walked))))  # noqa: E731
+    assert left(exits, 3.1) and not left(exits, 2.9) and not left(env, 3.1)
+    assert not left(HexapodEnv(EnvConfig(scene="flat", history_length=2, tile_exit_ends_episode=True)), 3.1)
+    with pytest.raises(ValueError, match="tile_exit_ends_episode"):
+        EnvConfig(scene="terrain_grid", tile_exit_ends_episode="yes")
+
+
+def test_walking_out_of_the_tile_truncates_the_episode_and_promotes():
+    """With ``tile_exit_ends_episode`` a robot past half a tile from its spawn is done this step as a
+    truncation (not a termination) and auto-resets one level up; one still on its tile walks on."""
+    env = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, tile_exit_ends_episode=True))
+    flat = env.grid_type_names.index("flat")
+    st = jax.jit(jax.vmap(env.reset_on_tile))(jax.random.split(jax.random.PRNGKey(0), 2), jnp.array([3, 3]),
+                                     jnp.array([flat, flat]))
+    # the second robot 3.2 m along y (the next level's flat tile), standing on it as the first does
+    qpos = st.pipeline_state.qpos.at[1, 1].add(3.2)
+    st = st.replace(pipeline_state=st.pipeline_state.replace(qpos=qpos))
+    out = jax.jit(jax.vmap(env.step))(st, jnp.zeros((2, 18)))
+    np.testing.assert_array_equal(np.asarray(out.info["truncation"]), [0.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(out.metrics["terminated"]), [0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(out.info["terrain_level"]), [3, 4])
+    assert float(out.info["step"][0]) == 1 and float(out.info["step"][1]) == 0  # a fresh episode
 
 
 def test_commands_off_the_flat_tiles_keep_the_start_ranges_from_rough_command_level():

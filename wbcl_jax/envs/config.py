@@ -102,6 +102,11 @@ class EnvConfig:
     terrain_promotion: str = "half_tile"
     promotion_tracked: float = 0.8
     promotion_min_travel: float = 1.0  # m
+    # A robot that walks out of its tile (over half a tile from its spawn, the half-tile promotion) ends its
+    # episode there, as a truncation (the value bootstraps) rather than a fall, and is promoted at once: a
+    # robot can rise at most one level an episode, so 20 s episodes set the curriculum's pace (design.md).
+    # False (every run before 2026-12-24): the episode runs on to its time limit.
+    tile_exit_ends_episode: bool = False
     # From this terrain level up, tiles other than the grid's flat ones draw commands from the command
     # curriculum's start ranges (CommandConfig.*_start), not its grown ones: full-speed turns on stairs
     # kept the levels down (design.md). None (runs before 2026-12-23): the grown ranges on every tile.
@@ -127,6 +132,8 @@ class EnvConfig:
             raise ValueError(f"terrain_demotion must be 'commanded' or 'legged_gym', got {self.terrain_demotion!r}")
         if self.terrain_promotion not in ("half_tile", "tracked"):
             raise ValueError(f"terrain_promotion must be 'half_tile' or 'tracked', got {self.terrain_promotion!r}")
+        if not isinstance(self.tile_exit_ends_episode, bool):
+            raise ValueError(f"tile_exit_ends_episode must be true or false, got {self.tile_exit_ends_episode!r}")
         if not 0 < self.promotion_tracked <= 1 or not self.promotion_min_travel > 0:
             raise ValueError(f"promotion_tracked must be in (0, 1] and promotion_min_travel > 0, got "
                              f"{self.promotion_tracked}, {self.promotion_min_travel}")

@@ -401,7 +401,7 @@ class HexapodEnv(Env):
         tilted = rot[2, 2] < jnp.cos(self.cfg.max_tilt)
         terminated = trunk_contact | tilted | ~finite
         step_i = info["step"] + 1
-        truncated = (step_i >= self.cfg.episode_length) & ~terminated
+        truncated = ((step_i >= self.cfg.episode_length) | self._left_tile(info, data)) & ~terminated
         done = terminated | truncated
         reward = jnp.where(finite, reward, 0.0)
 
@@ -443,6 +443,13 @@ class HexapodEnv(Env):
         if not self.auto_reset:
             return new
         return self._auto_reset(new, k_reset, terminated)
+
+    def _left_tile(self, info, data):
+        """True where ``EnvConfig.tile_exit_ends_episode`` ends the episode: the robot is over half a tile
+        from its spawn (the distance that promotes it), on the curriculum's grid."""
+        if not (self.use_curriculum and self.cfg.tile_exit_ends_episode):
+            return jnp.zeros((), bool)
+        return jnp.linalg.norm(data.qpos[:2] - info["spawn_xy"]) > self.terrain.tile / 2
 
     def _next_level(self, info, data, fell):
         """Promotion per ``EnvConfig.terrain_promotion``; demotion per ``EnvConfig.terrain_demotion``."""
