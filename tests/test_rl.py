@@ -483,6 +483,17 @@ def test_experiment_configs_load():
     cap = config_lib.load(REPO / "experiments" / "rough_air_cap20.json")
     assert cap.follower_config().torque_cap == 20.0 and dag.follower_config().torque_cap is None
     assert replace(cap, name=dag.name, wbc=dag.wbc) == dag
+    # rough_air_stairs_exit: rough_air_stairs_curr with the tile exit, which the recorded schedule names
+    curr, exits = (config_lib.load(REPO / "experiments" / f"{n}.json") for n in ("rough_air_stairs_curr", "rough_air_stairs_exit"))
+    assert exits.env_config().tile_exit_ends_episode and not curr.env_config().tile_exit_ends_episode
+    assert replace(exits.env_config(), tile_exit_ends_episode=False) == curr.env_config()
+    assert replace(exits, name=curr.name, env=curr.env) == curr
+    from types import SimpleNamespace
+
+    from wbcl_jax.rl.train import Trainer
+
+    terrain_text = lambda c: Trainer.schedule_description(SimpleNamespace(cfg=c, env_cfg=c.env_config()))["terrain"]  # noqa: E731
+    assert "walking out of the tile ends the episode" in terrain_text(exits) and "walking out" not in terrain_text(curr)
 
 
 # ---------------------------------------------------------------------------- CLI end to end

@@ -165,7 +165,9 @@ class Trainer:
                              + "; ranges grow to the env's max (2.3 m/s, 2.6 rad/s)"),
             "terrain": (f"env-side on the terrain_grid scene: {'legged_gym' if e.terrain_promotion == 'half_tile' else e.terrain_promotion!r} promotion, '{e.terrain_demotion}' demotion; "
                         + ("commands grown on every tile" if e.rough_command_level is None else
-                           f"start command ranges off the flat tiles from level {e.rough_command_level}")),
+                           f"start command ranges off the flat tiles from level {e.rough_command_level}")
+                        + ("; walking out of the tile ends the episode (truncation, promoted)"
+                           if e.tile_exit_ends_episode else "")),
         }
 
     # ------------------------------------------------------------------ init
