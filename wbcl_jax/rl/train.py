@@ -110,9 +110,7 @@ class Trainer:
         self.student_opt = _aux_optimizer(cfg.student)
         self.estimator_opt = _aux_optimizer(cfg.estimator)
         self._reset = jax.jit(jax.vmap(self.env.reset))
-        # one jitted function for every resume: a fresh jax.jit(jax.vmap(...)) per call retraces and
-        # recompiles (5 s a call on the 2-core CPU's terrain grid)
-        self._reset_on_tile = jax.jit(jax.vmap(self.env.reset_on_tile))
+        self._reset_on_tile = None  # jitted on first use (_envs_on_tiles): only grid envs have reset_on_tile
         self._compiled = None
         self.n_devices = devices or 1
         if cfg.num_envs % self.n_devices:
@@ -431,6 +429,10 @@ class Trainer:
         else:
             tiles = gen.choice(flat.size, size=E, p=flat / flat.sum())
         level, ttype = jnp.asarray(tiles // T, jnp.int32), jnp.asarray(tiles % T, jnp.int32)
+        if self._reset_on_tile is None:
+            # one jitted function for every resume: a fresh jax.jit(jax.vmap(...)) per call retraces and
+            # recompiles (5 s a call on the 2-core CPU's terrain grid)
+            self._reset_on_tile = jax.jit(jax.vmap(self.env.reset_on_tile))
         return self._reset_on_tile(jax.random.split(k_env, E), level, ttype)
 
     def from_learner(self, learner: TrainState, seed: int | None = None, terrain_counts=None) -> TrainState:
