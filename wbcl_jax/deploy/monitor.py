@@ -54,7 +54,7 @@ class SafetyMonitor:
                                 h, foot_xy=foot_xy, contact=contact, tau_abs_max=tau_abs_max, q=q),
                                 in_axes=(0, None, 0, None, None))))
         self._init, self._update = _JITTED[key]
-        self._contact_rules = safety_lib.contact_rules
+        self._contact_rules = safety_lib.contact_rules  # kept: safety_lib is imported here, lazily (jax)
         self.reset_counts()
 
     def reset_counts(self):

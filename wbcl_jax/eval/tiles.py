@@ -35,10 +35,8 @@ def probe_tiles(policy, ttype: str, levels, *, per: int = 1, seconds: float = 8.
     import jax
     import jax.numpy as jnp
 
-    from wbcl_jax import robot as robot_lib
-    from wbcl_jax.envs import HexapodEnv
     from wbcl_jax.envs.config import replace
-    from wbcl_jax.rl.train import make_follower
+    from wbcl_jax.rl.train import make_env
 
     if who not in ("student", "teacher"):
         raise ValueError(f"who must be 'student' or 'teacher', got {who!r}")
@@ -52,8 +50,7 @@ def probe_tiles(policy, ttype: str, levels, *, per: int = 1, seconds: float = 8.
     ecfg = replace(cfg.env_config(), scene="terrain_grid", terrain_curriculum=True)
     if command is not None:
         ecfg = replace(ecfg, commands={"fixed": tuple(float(c) for c in command)})
-    spec = robot_lib.robot_spec(robot_lib.load_model(ecfg.scene))
-    env = HexapodEnv(ecfg, follower=make_follower(cfg.follower, spec, cfg.follower_config()), auto_reset=False)
+    env = make_env(cfg, ecfg, auto_reset=False)
     if ttype not in env.grid_type_names:
         raise ValueError(f"unknown terrain type {ttype!r}; the grid's types: {', '.join(env.grid_type_names)}")
     levels = [int(v) for v in levels]

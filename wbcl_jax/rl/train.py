@@ -74,13 +74,15 @@ def make_follower(name: str, spec, wbc_config=None):
     raise ValueError(f"unknown follower {name!r}; use 'pd' or 'wbc'")
 
 
-def make_env(cfg: TrainConfig):
+def make_env(cfg: TrainConfig, env_cfg=None, **env_kw):
+    """The env ``cfg`` trains in, with its follower; ``env_cfg`` replaces ``cfg.env_config()`` (a probe's
+    variant of it) and ``env_kw`` go to ``HexapodEnv`` (``auto_reset``)."""
     from wbcl_jax import robot as robot_lib
     from wbcl_jax.envs import HexapodEnv
 
-    env_cfg = cfg.env_config()
+    env_cfg = cfg.env_config() if env_cfg is None else env_cfg
     spec = robot_lib.robot_spec(robot_lib.load_model(env_cfg.scene))
-    return HexapodEnv(env_cfg, follower=make_follower(cfg.follower, spec, cfg.follower_config()))
+    return HexapodEnv(env_cfg, follower=make_follower(cfg.follower, spec, cfg.follower_config()), **env_kw)
 
 
 def _ppo_optimizer(cfg):
