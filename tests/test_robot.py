@@ -124,3 +124,43 @@ def test_generator_reproduces_committed_files(tmp_path, monkeypatch):
     build = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(build)
     assert build.robot_xml() == (robot.ROBOTS_DIR / "elspider_air" / "elspider_air.xml").read_text()
+
+
+def test_terrain_grid_is_generated_with_sharp_risers():
+    """The grid scene's heights come from wbcl_jax.terrain_grid at load, with one-sample (2 cm) risers
+    like the Table IV stairs course, and the 5 cm relief of the other tiles kept (design.md)."""
+    from wbcl_jax import terrain_grid as tg
+
+    m = robot.load_model("terrain_grid")
+    z = m.hfield_data.reshape(m.hfield_nrow[0], m.hfield_ncol[0]) * m.hfield_size[0, 2]
+    n = int(round(tg.GRID_TILE / tg.GRID_RES))
+    assert z.shape == (tg.GRID_LEVELS * n, len(tg.GRID_TYPES) * n)
+    np.testing.assert_allclose(z, tg.training_grid(), atol=1e-6)
+    stairs = tg.GRID_TYPES.index("stairs_up")
+    for level in (1, 8):
+        tile = z[level * n:(level + 1) * n, stairs * n:(stairs + 1) * n]
+        riser = 0.02 + 0.12 * level / (tg.GRID_LEVELS - 1)
+        steps = np.diff(tile[n // 2])  # a row through the tile's centre
+        rising = steps[np.abs(steps) > 1e-6]
+        # every riser is one sample wide: each nonzero difference is a whole riser
+        np.testing.assert_allclose(np.abs(rising), riser, rtol=1e-5)
+        assert len(rising) == 2 * int(np.floor((tg.GRID_TILE / 2) / tg.STAIRS_TREAD - 1e-9))
+    # the course's own risers have the same width
+    stairs_course = robot.load_model("stairs")
+    dx = 2 * stairs_course.hfield_size[0, 0] / (stairs_course.hfield_ncol[0] - 1)
+    assert abs(dx - 2 * m.hfield_size[0, 0] / (m.hfield_ncol[0] - 1)) < 1e-3
+    # the other tiles: their 5 cm relief, resampled (same values at the coarse samples' positions)
+    rough = tg.GRID_TYPES.index("rough_flat")
+    coarse = tg._tile_at("rough_flat", 5, tg.RELIEF_RES, tg.GRID_TILE, 0)
+    fine = z[5 * n:6 * n, rough * n:(rough + 1) * n]
+    assert abs(fine.max() - coarse.max()) < 0.1 * coarse.max() and abs(fine.mean() - coarse.mean()) < 1e-3
+
+
+def test_terrain_grid_shape_mismatch_is_a_clear_error(tmp_path):
+    xml = (robot.ROBOTS_DIR / "elspider_air" / "scene_terrain_grid.xml").read_text()
+    bad = xml.replace('nrow="3000"', 'nrow="2999"')
+    assert bad != xml
+    (tmp_path / "elspider_air.xml").write_text((robot.ROBOTS_DIR / "elspider_air" / "elspider_air.xml").read_text())
+    (tmp_path / "scene.xml").write_text(bad)
+    with pytest.raises(robot.RobotModelError, match="rebuild the scene"):
+        robot.load_model(str(tmp_path / "scene.xml"))

@@ -40,11 +40,41 @@ def scene_path(scene: str, robot: str = "elspider_air") -> pathlib.Path:
 
 
 def load_model(scene: str = "flat") -> mujoco.MjModel:
+    """The compiled scene; a ``terrain_grid`` heightfield declared without a file gets its heights here."""
     path = scene_path(scene)
     try:
-        return mujoco.MjModel.from_xml_path(str(path))
+        model = mujoco.MjModel.from_xml_path(str(path))
     except ValueError as e:  # mujoco raises ValueError with the parser's message
         raise RobotModelError(f"could not load MJCF {path}: {e}") from e
+    fill_terrain_grid(model)
+    return model
+
+
+def fill_terrain_grid(model: mujoco.MjModel) -> None:
+    """Writes wbcl_jax.terrain_grid's heights into an all-zero heightfield named ``terrain_grid``.
+
+    The grid is generated rather than stored (22 MB at the stairs' 2 cm resolution; terrain_grid.py).
+    A heightfield with data (from a file) is left as it is; a shape other than the generator's is an error.
+    """
+    h = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_HFIELD, "terrain_grid")
+    if h < 0:
+        return
+    adr, nrow, ncol = int(model.hfield_adr[h]), int(model.hfield_nrow[h]), int(model.hfield_ncol[h])
+    data = model.hfield_data[adr:adr + nrow * ncol]
+    if np.any(data != 0):
+        return
+    from wbcl_jax.terrain_grid import training_grid
+
+    z = training_grid()
+    if z.shape != (nrow, ncol):
+        raise RobotModelError(f"heightfield 'terrain_grid' is {nrow} x {ncol} samples; the generator "
+                              f"(wbcl_jax.terrain_grid) makes {z.shape[0]} x {z.shape[1]}: rebuild the scene "
+                              "(python robots/elspider_air/build.py)")
+    zmax = float(model.hfield_size[h, 2])
+    if abs(float(z.max()) - zmax) > 1e-5 * max(zmax, 1.0):
+        raise RobotModelError(f"heightfield 'terrain_grid' declares a height of {zmax} m, the generator "
+                              f"{float(z.max())} m: rebuild the scene (python robots/elspider_air/build.py)")
+    model.hfield_data[adr:adr + nrow * ncol] = (z / zmax).ravel()  # MuJoCo's elevation = data * size[2]
 
 
 def numeric(model: mujoco.MjModel, name: str) -> np.ndarray | None:

@@ -9,8 +9,12 @@ Outputs: elspider_air.xml (robot), scene_*.xml, and the heightfield .bin files t
 from __future__ import annotations
 
 import pathlib
+import sys
 
 import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))  # the repository, for wbcl_jax
+from wbcl_jax.terrain_grid import GRID_LEVELS, GRID_RES, GRID_TILE, GRID_TYPES, training_grid  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -250,38 +254,18 @@ def rough_heights(half=5.0, res=0.05, amp=0.05, seed=0):
     return z * (amp / max(z.max(), 1e-9))
 
 
-# Training terrain grid: rows = difficulty levels, columns = terrain types.
-GRID_LEVELS = 10
-GRID_TYPES = ("smooth_slope", "rough_slope", "stairs_up", "stairs_down", "rough_flat", "flat")
-GRID_TILE = 6.0  # m
-GRID_RES = 0.05
-
-
-def grid_tile(ttype: str, level: int, res=GRID_RES, tile=GRID_TILE, seed=0) -> np.ndarray:
-    n = int(round(tile / res))
-    u = np.arange(n) * res - tile / 2 + res / 2
-    X, Y = np.meshgrid(u, u)
-    d = level / (GRID_LEVELS - 1)
-    rng = np.random.default_rng(seed + 97 * level + 13 * GRID_TYPES.index(ttype))
-    if ttype in ("smooth_slope", "rough_slope"):
-        # a pyramid: the robot climbs out of the centre in any direction
-        z = np.maximum(np.abs(X), np.abs(Y)) * np.tan(np.radians(20.0 * d))
-        if ttype == "rough_slope":
-            z = z + rng.uniform(0, 0.02 + 0.04 * d, z.shape)
-    elif ttype in ("stairs_up", "stairs_down"):
-        riser, tread = 0.02 + 0.12 * d, 0.30
-        k = np.floor(np.maximum(np.abs(X), np.abs(Y)) / tread)
-        z = k * riser if ttype == "stairs_up" else (k.max() - k) * riser
-    elif ttype == "rough_flat":
-        z = rng.uniform(0, 0.01 + 0.06 * d, X.shape)
-    else:
-        z = np.zeros_like(X)
-    return z - z.min()
-
-
-def training_grid(res=GRID_RES, tile=GRID_TILE) -> np.ndarray:
-    rows = [np.concatenate([grid_tile(t, lvl, res, tile) for t in GRID_TYPES], axis=1) for lvl in range(GRID_LEVELS)]
-    return np.concatenate(rows, axis=0)
+# Training terrain grid: generated in memory by wbcl_jax.terrain_grid when the scene is loaded
+# (robot.load_model), so the XML declares the heightfield's shape and extent only.
+def grid_scene() -> str:
+    z = training_grid()
+    hx, hy = z.shape[1] * GRID_RES / 2, z.shape[0] * GRID_RES / 2
+    asset = (f'\n    <hfield name="terrain_grid" nrow="{z.shape[0]}" ncol="{z.shape[1]}" '
+             f'size="{hx:.6g} {hy:.6g} {float(z.max()):.6g} 0.1"/>')
+    floor = '<geom name="terrain" type="hfield" hfield="terrain_grid" pos="0.0 0.0 0" material="grid" friction="1.0"/>'
+    # The env reads the grid layout from here: levels (rows along y), types (columns along x), tile size.
+    layout = (f'\n  <custom><numeric name="terrain_grid" data="{GRID_LEVELS} {len(GRID_TYPES)} {GRID_TILE}"/>'
+              f'<text name="terrain_grid_types" data="{" ".join(GRID_TYPES)}"/></custom>')
+    return _scene("terrain_grid", floor, asset, 1.0, layout)
 
 
 def main() -> None:
@@ -292,12 +276,7 @@ def main() -> None:
     (HERE / "scene_slope.xml").write_text(_hfield_scene("slope", slope_heights(), 6.0, 2.0, (COURSE_CENTER_X, 0.0)))
     (HERE / "scene_stairs.xml").write_text(_hfield_scene("stairs", stairs_heights(), 6.0, 2.0, (COURSE_CENTER_X, 0.0)))
     (HERE / "scene_rough.xml").write_text(_hfield_scene("rough", rough_heights(), 5.0, 5.0))
-    z = training_grid()
-    hx, hy = z.shape[1] * GRID_RES / 2, z.shape[0] * GRID_RES / 2
-    # The env reads the grid layout from here: levels (rows along y), types (columns along x), tile size.
-    layout = (f'\n  <custom><numeric name="terrain_grid" data="{GRID_LEVELS} {len(GRID_TYPES)} {GRID_TILE}"/>'
-              f'<text name="terrain_grid_types" data="{" ".join(GRID_TYPES)}"/></custom>')
-    (HERE / "scene_terrain_grid.xml").write_text(_hfield_scene("terrain_grid", z, hx, hy, custom=layout))
+    (HERE / "scene_terrain_grid.xml").write_text(grid_scene())
 
 
 if __name__ == "__main__":
