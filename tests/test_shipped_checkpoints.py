@@ -22,6 +22,7 @@ ROUGH_AIR = REPO / "checkpoints" / "rough_air"
 ROUGH_AIR_EST = REPO / "checkpoints" / "rough_air_est"
 ROUGH_AIR_CMD = REPO / "checkpoints" / "rough_air_cmd"
 ROUGH_AIR_DAGGER = REPO / "checkpoints" / "rough_air_dagger"
+ROUGH_AIR_STAIRS = REPO / "checkpoints" / "rough_air_stairs"
 E2E = REPO / "checkpoints" / "e2e"
 RMA = REPO / "checkpoints" / "rma"
 
@@ -264,6 +265,39 @@ def test_rough_air_dagger_sets_off_at_a_low_command():
     log, h = _deploy_flat_stiff(ROUGH_AIR_DAGGER, lambda t: (0.0 if t < 0.5 else 0.3, 0.0, 0.0), duration=6.0)
     assert not log.fell
     assert 0.2 < _mean_vx(log, start_s=3.0) < 0.45
+    _assert_no_torque_hazard(h)
+
+
+def test_rough_air_stairs_was_trained_as_its_config_says_on_the_sharp_riser_grid():
+    """rough_air_stairs: three GPU chunks (the stairs curriculum, then the tile exit on the 2 cm grid);
+    its last chunk ran experiments/rough_air_stairs_exit.json at a tree with the generated grid."""
+    from wbcl_jax.rl import config as config_lib
+    from wbcl_jax.rl.policy import Policy
+
+    meta = json.loads((ROUGH_AIR_STAIRS / "meta.json").read_text())
+    cfg = config_lib.load(REPO / "experiments" / "rough_air_stairs_exit.json")
+    shipped = config_lib.from_dict({**meta["config"], "log_every": cfg.log_every,
+                                    "keep_checkpoints": cfg.keep_checkpoints})
+    assert shipped == cfg and meta["kind"] == "learner"
+    assert meta["git_revision"].startswith("fcfea98")  # the commit that generates the 2 cm grid
+    before = json.loads((ROUGH_AIR_DAGGER / "meta.json").read_text())
+    assert meta["step"] > before["step"] and meta["env_steps"] > before["env_steps"]
+    log = [json.loads(line) for line in (ROUGH_AIR_STAIRS / "metrics.jsonl").read_text().splitlines()]
+    assert meta["step"] - 5 < log[-1]["iteration"] <= meta["step"]
+    assert log[-1]["terrain/level_stairs_up"] > log[0]["terrain/level_stairs_up"] + 0.3
+    pol = Policy.from_checkpoint(ROUGH_AIR_STAIRS)
+    assert pol.cfg.env_config().tile_exit_ends_episode and pol.cfg.student.dagger_fraction == 0.25
+
+
+@pytest.mark.slow
+def test_rough_air_stairs_climbs_the_12_cm_stairs():
+    """rough_air_stairs: 0.5 m/s at the stairs course (eight 12 cm risers from x = 1 m, 30 cm treads) under
+    the deployment follower (20 N m cap), unsteered, from the spawn: it climbs risers without falling,
+    where rough_air_dagger stops or falls at the first (docs/training.md)."""
+    log, h = _deploy_flat_stiff(ROUGH_AIR_STAIRS, (0.5, 0.0, 0.0), duration=6.0, scene="stairs")
+    assert not log.fell
+    assert log.base_pos[-1, 0] > 1.45, log.base_pos[-1]  # past the second riser (x = 1.3 m)
+    assert log.base_pos[-1, 2] - log.base_pos[0, 2] > 0.15, log.base_pos[-1]
     _assert_no_torque_hazard(h)
 
 
