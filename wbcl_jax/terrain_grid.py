@@ -15,6 +15,8 @@ onto the finer grid (their random bumps would otherwise become 2 cm spikes).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 GRID_LEVELS = 10
@@ -68,6 +70,11 @@ def grid_tile(ttype: str, level: int, res: float = GRID_RES, tile: float = GRID_
 
 
 def training_grid(res: float = GRID_RES, tile: float = GRID_TILE) -> np.ndarray:
-    """The whole grid [m]: level rows along y (level 0 first), the GRID_TYPES columns along x."""
+    """The whole grid [m]: level rows along y (level 0 first), the GRID_TYPES columns along x (a fresh copy)."""
+    return _training_grid(res, tile).copy()
+
+
+@functools.lru_cache(maxsize=1)  # ~0.5 s a build, and a training process loads the scene several times
+def _training_grid(res: float, tile: float) -> np.ndarray:
     rows = [np.concatenate([grid_tile(t, lvl, res, tile) for t in GRID_TYPES], axis=1) for lvl in range(GRID_LEVELS)]
     return np.concatenate(rows, axis=0)
