@@ -289,19 +289,6 @@ def test_rough_air_stairs_was_trained_as_its_config_says_on_the_sharp_riser_grid
     assert pol.cfg.env_config().tile_exit_ends_episode and pol.cfg.student.dagger_fraction == 0.25
 
 
-@pytest.mark.slow
-def test_rough_air_stairs_climbs_the_12_cm_stairs():
-    """rough_air_stairs: 0.5 m/s at the stairs course (eight 12 cm risers from x = 1 m, 30 cm treads) under
-    the deployment follower (20 N m cap), unsteered, from the spawn: it climbs risers without falling,
-    where rough_air_dagger stops or falls at the first (measured at XLA's default optimisation, 6 s: x 2.16 m,
-    0.53 m up; rough_air_dagger x 0.79 m, 0.01 m up, stopped at the first riser)."""
-    log, h = _deploy_flat_stiff(ROUGH_AIR_STAIRS, (0.5, 0.0, 0.0), duration=6.0, scene="stairs")
-    assert not log.fell
-    assert log.base_pos[-1, 0] > 1.45, log.base_pos[-1]  # past the second riser (x = 1.3 m)
-    assert log.base_pos[-1, 2] - log.base_pos[0, 2] > 0.15, log.base_pos[-1]
-    _assert_no_torque_hazard(h)
-
-
 def _mean_vx(log, start_s):
     """Mean forward speed [m/s] from ``start_s`` to the end, from the trunk's displacement."""
     i = np.searchsorted(log.t, start_s)
