@@ -193,3 +193,25 @@ def test_mujoco_gl_default_respects_the_user():
     env["MUJOCO_GL"] = "osmesa"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "osmesa"
+
+
+def test_readme_gif_commands_parse_and_name_files_that_exist():
+    """docs/media/make_gif.py's docstring holds the command of every GIF the README shows: each still
+    parses, and names a shipped checkpoint, a GIF in the README and an existing deployment config."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("make_gif", root / "docs/media/make_gif.py")
+    make_gif = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_gif)
+    readme = (root / "README.md").read_text()
+    commands = make_gif.readme_commands()
+    shown = {line.split("(")[-1].rstrip(")") for line in readme.splitlines() if line.startswith("![")}
+    assert {make_gif.parse_args(c).out for c in commands} == shown
+    for c in commands:
+        a = make_gif.parse_args(c)
+        assert (root / a.checkpoint / "meta.json").is_file(), a.checkpoint
+        assert a.follower_config is None or (root / a.follower_config).is_file()
+    with pytest.raises(SystemExit):
+        make_gif.parse_args(["ours", "--scene", "flat", "--out", "x.gif"])  # no checkpoint
