@@ -542,6 +542,12 @@ def test_example_configs_load(spec):
     fb = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / "stiff_tracking_budget.toml", spec=spec).follower_config
     assert (fb.kp, fb.kd, fb.torque_cap, fb.iter_budget) == (2000.0, 90.0, 20.0, 5) and fc.iter_budget is None
     assert c.follower_config.soil == "dry_sand" and c.noise.gyro == 0.01
+    caps = {n: dcfg.load_deploy_config(REPO / "experiments" / "deploy" / f"flat_stiff{n}.toml", spec=spec)
+            .follower_config for n in ("", "_cap25", "_nocap")}
+    assert [(f.kp, f.kd) for f in caps.values()] == [(1000.0, 60.0)] * 3
+    assert (caps[""].torque_cap, caps["_cap25"].torque_cap) == (20.0, 25.0)
+    # no cap: T3 holds the motors' limit
+    assert caps["_nocap"].torque_cap is None
 
 
 @pytest.mark.parametrize("d, field", [
