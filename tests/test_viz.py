@@ -215,3 +215,6 @@ def test_readme_gif_commands_parse_and_name_files_that_exist():
         assert a.follower_config is None or (root / a.follower_config).is_file()
     with pytest.raises(SystemExit):
         make_gif.parse_args(["ours", "--scene", "flat", "--out", "x.gif"])  # no checkpoint
+    with pytest.raises(SystemExit):  # the PD baselines have no whole-body follower to configure
+        make_gif.parse_args(["rma", "--checkpoint", "c", "--scene", "flat", "--out", "x.gif",
+                             "--follower-config", "experiments/deploy/flat_stiff.toml"])

@@ -27,14 +27,18 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="flat_pd: a flat-ground learner with the PD follower")
     p.add_argument("--checkpoint", required=True, metavar="DIR")
     p.add_argument("--scene", required=True, help="flat, slope, stairs, rough, low_friction")
-    p.add_argument("--follower-config", metavar="TOML", help="deployment config whose follower and plant to use")
+    p.add_argument("--follower-config", metavar="TOML",
+                   help="ours: the deployment config whose whole-body follower and plant to use")
     p.add_argument("--duration", type=float, default=20.0, metavar="S")
     p.add_argument("--trial", type=int, default=0, help="start pose of Table IV's trial N (0 = the spawn)")
     p.add_argument("--walk", type=float, metavar="S", help="walk straight for S seconds instead of a course trial")
     p.add_argument("--every", type=int, default=80, help="one frame per this many 5 ms physics steps")
     p.add_argument("--size", type=int, nargs=2, default=(256, 192), metavar=("W", "H"))
     p.add_argument("--out", required=True, metavar="FILE.gif")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if a.follower_config and a.method != "ours":
+        p.error("--follower-config is the whole-body follower's: only with method 'ours'")
+    return a
 
 
 def readme_commands() -> list[list[str]]:
