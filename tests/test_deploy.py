@@ -548,6 +548,8 @@ def test_example_configs_load(spec):
     assert (caps[""].torque_cap, caps["_cap25"].torque_cap) == (20.0, 25.0)
     # no cap: T3 holds the motors' limit
     assert caps["_nocap"].torque_cap is None
+    k = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / "flat_stiff_k1250.toml", spec=spec).follower_config
+    assert (k.kp, k.kd, k.torque_cap) == (1250.0, 67.0, 20.0)
 
 
 @pytest.mark.parametrize("d, field", [
