@@ -26,7 +26,7 @@ METHODS = ("ours", "e2e", "rma", "mpc_wbc")
 # The networks.method each learned method's checkpoint must have been trained with.
 POLICY_METHOD = {"ours": "wbcl", "e2e": "e2e", "rma": "rma"}
 REPO = pathlib.Path(__file__).resolve().parents[2]
-# ours: the shipped rough-terrain policy that climbs the 20 deg slope (checkpoints/README.md).
+# ours: the shipped rough-terrain policy that climbs the 20 deg slope and the 12 cm stairs (checkpoints/README.md).
 DEFAULT_CHECKPOINTS = {"ours": "checkpoints/rough_air_stairs", "e2e": "checkpoints/e2e", "rma": "checkpoints/rma"}
 
 
