@@ -270,6 +270,17 @@ def test_commands_and_trial_perturbations():
     a, b = E.trial_init(0, 1), E.trial_init(0, 2)
     assert a != b and abs(a["xy"][1]) <= 0.3 and abs(a["yaw"]) <= 0.1 and a == E.trial_init(0, 1)
     assert E.rom_range(40.0) == pytest.approx((-np.radians(20), np.radians(20)))
+    # A course trial: trial N's start pose and seed, the command after settling, the goal as its end.
+    kw = E.course_trial("stairs", 2, seed=0, speed=0.5, settle=0.5, operator=None)
+    assert kw["seed"] == 2 and kw["init"] == b and kw["steer"] is None
+    assert kw["command"](0.4)[0] == 0 and kw["command"](0.6)[0] == 0.5
+    stop = kw["stop_when"]
+
+    class Truth:
+        def __init__(self, x):
+            self.base_pos = np.array([x, 0.0, 0.3])
+
+    assert not stop(Truth(E.goal_x("stairs") - 0.01)) and stop(Truth(E.goal_x("stairs")))
 
 
 def test_hazards_match_the_deploy_monitor():

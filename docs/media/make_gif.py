@@ -56,7 +56,7 @@ def main(argv=None):
     from wbcl_jax.baselines import make_controller, policy_controller
     from wbcl_jax.deploy.interface import run_episode
     from wbcl_jax.deploy.operator import Operator
-    from wbcl_jax.eval.experiments import goal_reached, goal_x, step_command, trial_init
+    from wbcl_jax.eval.experiments import course_trial
     from wbcl_jax.rl.policy import Policy
 
     plant = {}
@@ -76,9 +76,8 @@ def main(argv=None):
     if a.walk is not None:
         log = run_episode(ctrl, a.scene, (0.5, 0.0, 0.0), a.walk, seed=0, **plant)
     else:
-        log = run_episode(ctrl, a.scene, step_command((0.5, 0.0, 0.0), 0.5), a.duration, seed=a.trial,
-                          init=trial_init(0, a.trial), steer=Operator(),
-                          stop_when=goal_reached(goal_x(a.scene)), **plant)
+        kw = course_trial(a.scene, a.trial, operator=Operator())
+        log = run_episode(ctrl, a.scene, kw.pop("command"), a.duration, **kw, **plant)
     print(f"fell {log.fell}  end {log.t[-1]:.2f} s  x {log.base_pos[-1, 0]:.2f} m")
     print(viz.save_episode_video(log, robot.load_model(a.scene), a.out, every=a.every,
                                  width=a.size[0], height=a.size[1]))

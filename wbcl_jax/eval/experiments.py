@@ -185,6 +185,16 @@ def trial_init(seed: int, trial: int) -> dict | None:
     return {"xy": (0.0, float(rng.uniform(-0.3, 0.3))), "yaw": float(rng.uniform(-0.1, 0.1))}
 
 
+def course_trial(scene: str, trial: int, *, seed: int = 0, speed: float = 0.5, settle: float = 0.5,
+                 operator: Operator | None = None) -> dict:
+    """``run_episode``'s keyword arguments (all but controller, scene and duration) for Table IV's
+    course trial ``trial`` on ``scene``: stand ``settle`` s, then ``speed`` m/s steered by ``operator``
+    from the trial's start pose, ending when the trunk reaches the course's goal.  One definition, so
+    that a re-run of trial N (docs/media/make_gif.py, diagnostics) is the table's trial N."""
+    return {"command": step_command((speed, 0.0, 0.0), settle), "seed": trial, "init": trial_init(seed, trial),
+            "steer": operator, "stop_when": goal_reached(goal_x(scene))}
+
+
 # ---------------------------------------------------------------------------- running episodes
 class Runner:
     """Runs episodes with one progress bar per experiment and keeps a record of each."""
@@ -324,10 +334,10 @@ def run_table(opts: EvalOptions) -> Result:
                 for i in range(n):
                     # A trial ends at its goal: the course's heightfield ends at x = 9 m, which a policy
                     # tracking 0.5 m/s would otherwise walk off (a fall) before the 20 s are up.
-                    log, rec = runner.run(ctrl, scene, step_command((opts.course_speed, 0, 0), d.settle), dur,
-                                          label=m, scenario=scene, seed=i, init=trial_init(opts.seed, i),
-                                          cfg=opts.metric, stop_when=goal_reached(goals[scene]),
-                                          steer=opts.operator)
+                    kw = course_trial(scene, i, seed=opts.seed, speed=opts.course_speed, settle=d.settle,
+                                      operator=opts.operator)
+                    log, rec = runner.run(ctrl, scene, kw.pop("command"), dur, label=m, scenario=scene,
+                                          cfg=opts.metric, **kw)
                     rec["success"] = float(M.success(log, goals[scene]))
                     rec["time_to_goal_s"] = float(log.t[-1]) if rec["success"] else float("nan")
                     rec["distance_m"] = M.distance_covered(log)
