@@ -488,6 +488,12 @@ def test_experiment_configs_load():
     assert exits.env_config().tile_exit_ends_episode and not curr.env_config().tile_exit_ends_episode
     assert replace(exits.env_config(), tile_exit_ends_episode=False) == curr.env_config()
     assert replace(exits, name=curr.name, env=curr.env) == curr
+    # rough_air_stairs_fast: rough_air_stairs_exit with three times the flat tiles, the only ones whose
+    # commands reach the full +-2.3 m/s (rough_command_level 0), to train the top speed
+    fast = config_lib.load(REPO / "experiments" / "rough_air_stairs_fast.json")
+    assert fast.env_config().terrain_type_weights == {"stairs_up": 3.0, "flat": 3.0}
+    assert replace(fast.env_config(), terrain_type_weights=exits.env_config().terrain_type_weights) == exits.env_config()
+    assert replace(fast, name=exits.name, env=exits.env) == exits
     from types import SimpleNamespace
 
     from wbcl_jax.rl.train import Trainer
