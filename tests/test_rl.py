@@ -494,6 +494,11 @@ def test_experiment_configs_load():
     assert fast.env_config().terrain_type_weights == {"stairs_up": 3.0, "flat": 3.0}
     assert replace(fast.env_config(), terrain_type_weights=exits.env_config().terrain_type_weights) == exits.env_config()
     assert replace(fast, name=exits.name, env=exits.env) == exits
+    # rough_air_stairs_k1250: rough_air_stairs_exit trained under the stiffer T4 of flat_stiff_k1250.toml
+    stiff = config_lib.load(REPO / "experiments" / "rough_air_stairs_k1250.json")
+    assert (stiff.follower_config().kp, stiff.follower_config().kd) == (1250.0, 67.0)
+    assert (exits.follower_config().kp, exits.follower_config().kd) == (1000.0, 60.0)
+    assert replace(stiff, name=exits.name, wbc=exits.wbc) == exits
     from types import SimpleNamespace
 
     from wbcl_jax.rl.train import Trainer
