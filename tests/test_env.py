@@ -329,11 +329,11 @@ def test_terrain_curriculum_promotes_and_demotes():
         def __init__(self, xy):
             self.qpos = jnp.array([xy[0], xy[1], 0.2])
 
-    def nxt(level, walked, cmd=0.5, steps=1000, travel=None, fell=False, e=env):
+    def nxt(level, walked, cmd=0.5, steps=1000, travel=None, fell=False, e=env, ttype=2, key=0):
         travel = (cmd * steps * 0.02, 0.0) if travel is None else travel
         info = {"terrain_level": jnp.array(level), "spawn_xy": jnp.zeros(2), "step": jnp.array(steps),
-                "command": jnp.array([cmd, 0.0, 0.0]), "rng": jax.random.PRNGKey(0),
-                "cmd_travel": jnp.asarray(travel, jnp.float32)}
+                "command": jnp.array([cmd, 0.0, 0.0]), "rng": jax.random.PRNGKey(key),
+                "cmd_travel": jnp.asarray(travel, jnp.float32), "terrain_type": jnp.array(ttype)}
         return int(e._next_level(info, D((walked, 0.0)), jnp.asarray(fell)))
 
     for e in (env, legacy):
@@ -359,6 +359,22 @@ def test_terrain_curriculum_promotes_and_demotes():
     for bad in ({"terrain_promotion": "far"}, {"promotion_tracked": 0.0}, {"promotion_min_travel": -1.0}):
         with pytest.raises(ValueError, match="promotion"):
             EnvConfig(scene="terrain_grid", **bad)
+    # terrain_min_level: the stairs-up column (type 2) is never demoted below 6 nor sent back below it
+    floor = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, terrain_min_level={"stairs_up": 6}))
+    np.testing.assert_array_equal(floor.terrain_min_levels, [0, 0, 6, 0, 0, 0])
+    assert nxt(6, 0.0, e=floor) == 6 and nxt(7, 0.0, e=floor) == 6 and nxt(6, 3.5, e=floor) == 7
+    assert nxt(6, 0.0, e=floor, ttype=0) == 5  # other columns as before
+    assert min(nxt(9, 5.0, e=floor, key=k) for k in range(40)) == 6
+    assert min(nxt(9, 5.0, e=floor, ttype=0, key=k) for k in range(40)) < 6
+    for bad in ({"stairs_up": -1}, {"stairs_up": 2.5}, {"stairs_up": True}, ["stairs_up"]):
+        with pytest.raises(ValueError, match="terrain_min_level"):
+            EnvConfig(scene="terrain_grid", terrain_min_level=bad)
+    with pytest.raises(ValueError, match=r"terrain_min_level: unknown terrain types \['stair_up'\]"):
+        HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, terrain_min_level={"stair_up": 6}))
+    with pytest.raises(ValueError, match="above this grid's top level 9"):
+        HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, terrain_min_level={"stairs_up": 10}))
+    lv, ty = (np.asarray(a) for a in jax.jit(jax.vmap(floor.sample_tile))(jax.random.split(jax.random.PRNGKey(3), 300)))
+    assert lv[ty == 2].min() == 6 and lv[ty != 2].max() == floor.cfg.max_init_level and lv[ty != 2].min() == 0
     # tile_exit_ends_episode: over half a tile from the spawn ends the episode; only on the grid, only when on
     exits = HexapodEnv(EnvConfig(scene="terrain_grid", history_length=2, tile_exit_ends_episode=True))
     left = lambda e, walked: bool(e._left_tile({"spawn_xy": jnp.zeros(2)}, D((0.0, walked))))  # noqa: E731

@@ -331,6 +331,13 @@ def test_terrain_levels_travel_with_the_learner(tmp_path, capsys):
     finally:
         tr.env.terrain_type_probs = None
     assert weighted[5, 1 % T] == 6 and weighted.sum() == 6
+    # with terrain_min_level the resumed envs start no lower than their column's floor
+    tr.env.terrain_min_levels = np.eye(T, dtype=np.int32)[0] * 8  # as {"smooth_slope": 8}
+    try:
+        floored = np.asarray(tr.terrain_counts(tr.from_learner(learner, terrain_counts=counts.tolist())))
+    finally:
+        tr.env.terrain_min_levels = None
+    assert floored[8, 0] == 3 and floored[7, 0] == 0 and floored[5, 1 % T] == 1 and floored.sum() == 6
     # another grid: a warning, and the initial levels
     capsys.readouterr()
     other = tr.from_learner(learner, terrain_counts=[[1, 2], [3, 0]])
@@ -499,12 +506,18 @@ def test_experiment_configs_load():
     assert (stiff.follower_config().kp, stiff.follower_config().kd) == (1250.0, 67.0)
     assert (exits.follower_config().kp, exits.follower_config().kd) == (1000.0, 60.0)
     assert replace(stiff, name=exits.name, wbc=exits.wbc) == exits
+    # rough_air_stairs_high: rough_air_stairs_exit with the stairs-up column kept at 10-14 cm risers
+    high = config_lib.load(REPO / "experiments" / "rough_air_stairs_high.json")
+    assert high.env_config().terrain_min_level == {"stairs_up": 6}
+    assert replace(high.env_config(), terrain_min_level=None) == exits.env_config()
+    assert replace(high, name=exits.name, env=exits.env) == exits
     from types import SimpleNamespace
 
     from wbcl_jax.rl.train import Trainer
 
     terrain_text = lambda c: Trainer.schedule_description(SimpleNamespace(cfg=c, env_cfg=c.env_config()))["terrain"]  # noqa: E731
     assert "walking out of the tile ends the episode" in terrain_text(exits) and "walking out" not in terrain_text(curr)
+    assert "lowest levels {'stairs_up': 6}" in terrain_text(high) and "lowest" not in terrain_text(exits)
 
 
 # ---------------------------------------------------------------------------- CLI end to end

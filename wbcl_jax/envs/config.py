@@ -90,6 +90,11 @@ class EnvConfig:
     # Applies at reset and when a run resumes from a learner (Trainer.from_learner); ignored off the
     # grid. None: every type alike (the uniform draw, as every run before 2026-12-23).
     terrain_type_weights: dict | None = None
+    # The lowest curriculum level per grid column, by type name ({"stairs_up": 6}; a type left out: 0):
+    # envs on that column are drawn, demoted and sent back from the top no lower than it. Table IV's 12 cm
+    # risers are stairs levels 7-8 (riser 2 + 12 * level / 9 cm), which the curriculum alone left with 0-2
+    # of ~1200 stairs envs (docs/training.md). None: every column from level 0.
+    terrain_min_level: dict | None = None
     # Terrain demotion (design.md): "commanded" demotes a robot that fell or covered under half of
     # the displacement its commands asked for (integrated in the world frame along its own heading);
     # "legged_gym" (runs before 2026-12-23) demotes below half of |current command| x elapsed time,
@@ -141,6 +146,13 @@ class EnvConfig:
                                                      or not isinstance(self.rough_command_level, int)
                                                      or self.rough_command_level < 0):
             raise ValueError(f"rough_command_level must be an integer >= 0 or None, got {self.rough_command_level!r}")
+        if self.terrain_min_level is not None:
+            m = self.terrain_min_level
+            if not isinstance(m, dict) or not all(isinstance(k, str) for k in m):
+                raise ValueError(f"terrain_min_level must map terrain type names to levels, got {m!r}")
+            bad = {k: v for k, v in m.items() if isinstance(v, bool) or not isinstance(v, int) or v < 0}
+            if bad:
+                raise ValueError(f"terrain_min_level: levels must be integers >= 0, got {bad}")
         if self.terrain_type_weights is not None:
             w = self.terrain_type_weights
             if not isinstance(w, dict) or not all(isinstance(k, str) for k in w):

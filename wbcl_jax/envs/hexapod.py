@@ -106,6 +106,7 @@ class HexapodEnv(Env):
         # apply there at any level (EnvConfig.rough_command_level).
         self._flat_types = tuple(i for i, n in enumerate(self.grid_type_names) if n == "flat")
         self.terrain_type_probs = self._type_probs(config.terrain_type_weights) if self.use_curriculum else None
+        self.terrain_min_levels = self._min_levels(config.terrain_min_level) if self.use_curriculum else None
         self._default_pose = jnp.asarray(self.spec.default_pose, jnp.float32)
         self._kp0 = jnp.broadcast_to(jnp.asarray(self.follower.kp, jnp.float32), (18,))
         self._kd0 = jnp.broadcast_to(jnp.asarray(self.follower.kd, jnp.float32), (18,))
@@ -131,14 +132,37 @@ class HexapodEnv(Env):
             raise ValueError(f"terrain_type_weights: every type weighs 0 ({weights})")
         return w / w.sum()
 
+    def _min_levels(self, floors: dict | None) -> np.ndarray | None:
+        """EnvConfig.terrain_min_level as one lowest level per grid column (None: 0 everywhere)."""
+        if floors is None:
+            return None
+        unknown = sorted(set(floors) - set(self.grid_type_names))
+        if unknown:
+            raise ValueError(f"terrain_min_level: unknown terrain types {unknown}; this grid has "
+                             f"{list(self.grid_type_names)}")
+        top = self.terrain.grid_levels - 1
+        high = {k: v for k, v in floors.items() if v > top}
+        if high:
+            raise ValueError(f"terrain_min_level: {high} above this grid's top level {top}")
+        return np.array([int(floors.get(n, 0)) for n in self.grid_type_names], np.int32)
+
+    def level_floor(self, ttype: jax.Array) -> jax.Array:
+        """The lowest curriculum level of grid column ``ttype`` (EnvConfig.terrain_min_level)."""
+        if self.terrain_min_levels is None:
+            return jnp.zeros_like(ttype)
+        return jnp.asarray(self.terrain_min_levels)[ttype]
+
     def sample_tile(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """A fresh episode's curriculum tile: a level up to max_init_level, a type by the type weights."""
+        """A fresh episode's curriculum tile: a level up to max_init_level (at least the column's
+        terrain_min_level), a type by the type weights."""
         k_level, k_type, _ = jax.random.split(rng, 3)  # reset's own split: its draws stay as before
         level = jax.random.randint(k_level, (), 0, self.cfg.max_init_level + 1)
         T = max(self.terrain.grid_types, 1)
         if self.terrain_type_probs is None:
-            return level, jax.random.randint(k_type, (), 0, T)
-        return level, jax.random.choice(k_type, T, p=jnp.asarray(self.terrain_type_probs, jnp.float32))
+            ttype = jax.random.randint(k_type, (), 0, T)
+        else:
+            ttype = jax.random.choice(k_type, T, p=jnp.asarray(self.terrain_type_probs, jnp.float32))
+        return jnp.maximum(level, self.level_floor(ttype)), ttype
 
     # ------------------------------------------------------------------ Brax Env API
     @property
@@ -468,9 +492,10 @@ class HexapodEnv(Env):
             demote = fell | (walked < 0.5 * jnp.linalg.norm(info["cmd_travel"]))
         lvl = info["terrain_level"] + promote.astype(jnp.int32) - (demote & ~promote).astype(jnp.int32)
         top = self.terrain.grid_levels - 1
+        lo = self.level_floor(info["terrain_type"]) if self.terrain_min_levels is not None else 0
         k = jax.random.fold_in(info["rng"], 7)
-        lvl = jnp.where(lvl > top, jax.random.randint(k, (), 0, top + 1), lvl)
-        return jnp.clip(lvl, 0, top)
+        lvl = jnp.where(lvl > top, jax.random.randint(k, (), lo, top + 1), lvl)
+        return jnp.clip(lvl, lo, top)
 
     def _auto_reset(self, state: State, rng, terminated) -> State:
         info = state.info

@@ -167,7 +167,8 @@ class Trainer:
                         + ("commands grown on every tile" if e.rough_command_level is None else
                            f"start command ranges off the flat tiles from level {e.rough_command_level}")
                         + ("; walking out of the tile ends the episode (truncation, promoted)"
-                           if e.tile_exit_ends_episode else "")),
+                           if e.tile_exit_ends_episode else "")
+                        + (f"; lowest levels {e.terrain_min_level}" if e.terrain_min_level else "")),
         }
 
     # ------------------------------------------------------------------ init
@@ -431,6 +432,7 @@ class Trainer:
         else:
             tiles = gen.choice(flat.size, size=E, p=flat / flat.sum())
         level, ttype = jnp.asarray(tiles // T, jnp.int32), jnp.asarray(tiles % T, jnp.int32)
+        level = jnp.maximum(level, self.env.level_floor(ttype))  # EnvConfig.terrain_min_level
         if self._reset_on_tile is None:
             # one jitted function for every resume: a fresh jax.jit(jax.vmap(...)) per call retraces and
             # recompiles (5 s a call on the 2-core CPU's terrain grid)
