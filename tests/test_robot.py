@@ -144,7 +144,11 @@ def test_terrain_grid_is_generated_with_sharp_risers():
         rising = steps[np.abs(steps) > 1e-6]
         # every riser is one sample wide: each nonzero difference is a whole riser
         np.testing.assert_allclose(np.abs(rising), riser, rtol=1e-5)
-        assert len(rising) == 2 * int(np.floor((tg.GRID_TILE / 2) / tg.STAIRS_TREAD - 1e-9))
+        assert len(rising) == 2 * (int(np.floor((tg.GRID_TILE / 2 - tg.STAIRS_LANDING) / tg.STAIRS_TREAD - 1e-9)) + 1)
+        # the flat landing around the spawn: the first riser 1 m from the centre, as on the course
+        u = (np.arange(n) + 0.5) * tg.GRID_RES - tg.GRID_TILE / 2
+        assert np.all(tile[n // 2][np.abs(u) < tg.STAIRS_LANDING] == 0)
+        assert np.all(tile[n // 2][np.abs(u) > tg.STAIRS_LANDING] > 0) and tg.STAIRS_LANDING == 1.0
     # the course's own risers have the same width
     stairs_course = robot.load_model("stairs")
     dx = 2 * stairs_course.hfield_size[0, 0] / (stairs_course.hfield_ncol[0] - 1)

@@ -25,6 +25,10 @@ GRID_TILE = 6.0  # m
 GRID_RES = 0.02  # m, the heightfield's sample spacing (= the stairs course's)
 RELIEF_RES = 0.05  # m, the spacing at which slopes and random relief are drawn
 STAIRS_TREAD = 0.30  # m
+# Half-width of the flat square at a stairs tile's centre, where its robots spawn: the first riser is this
+# far ahead, as on the Table IV course (start at x = 0, first riser at 1 m). Without it the front feet spawned
+# at the first riser and no policy learned to meet a riser from a flat approach (docs/design.md, "Stairs landing").
+STAIRS_LANDING = 1.0  # m
 
 
 def _samples(res: float, tile: float) -> np.ndarray:
@@ -44,7 +48,8 @@ def _tile_at(ttype: str, level: int, res: float, tile: float, seed: int) -> np.n
             z = z + rng.uniform(0, 0.02 + 0.04 * d, z.shape)
     elif ttype in ("stairs_up", "stairs_down"):
         riser = 0.02 + 0.12 * d
-        k = np.floor(np.maximum(np.abs(X), np.abs(Y)) / STAIRS_TREAD)
+        r = np.maximum(np.abs(X), np.abs(Y))
+        k = np.where(r < STAIRS_LANDING, 0.0, np.floor((r - STAIRS_LANDING) / STAIRS_TREAD) + 1)
         z = k * riser if ttype == "stairs_up" else (k.max() - k) * riser
     elif ttype == "rough_flat":
         z = rng.uniform(0, 0.01 + 0.06 * d, X.shape)

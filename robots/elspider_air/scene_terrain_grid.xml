@@ -9,7 +9,7 @@
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.25 0.3 0.35" rgb2="0.35 0.4 0.45" width="512" height="512"/>
     <material name="grid" texture="grid" texrepeat="8 8" reflectance="0.05"/>
-    <hfield name="terrain_grid" nrow="3000" ncol="1800" size="18 30 1.26 0.1"/>
+    <hfield name="terrain_grid" nrow="3000" ncol="1800" size="18 30 1.11814 0.1"/>
   </asset>
   <worldbody>
     <light pos="0 0 4" dir="0 0 -1" directional="true"/>
