@@ -93,7 +93,7 @@ class EnvConfig:
     # The lowest curriculum level per grid column, by type name ({"stairs_up": 6}; a type left out: 0):
     # envs on that column are drawn, demoted and sent back from the top no lower than it. Table IV's 12 cm
     # risers are stairs levels 7-8 (riser 2 + 12 * level / 9 cm), which the curriculum alone left with 0-2
-    # of ~1200 stairs envs (docs/training.md). None: every column from level 0.
+    # of 1536 stairs-up envs (docs/training.md). None: every column from level 0.
     terrain_min_level: dict | None = None
     # Terrain demotion (design.md): "commanded" demotes a robot that fell or covered under half of
     # the displacement its commands asked for (integrated in the world frame along its own heading);

@@ -119,15 +119,18 @@ class HexapodEnv(Env):
         foot_geoms = np.asarray(self.spec.foot_geom_ids)
         self._foot_geoms = foot_geoms
 
+    def _per_column(self, field: str, by_name: dict, default: float) -> np.ndarray:
+        """A config dict keyed by grid type names as one value per grid column (``default`` where unnamed)."""
+        unknown = sorted(set(by_name) - set(self.grid_type_names))
+        if unknown:
+            raise ValueError(f"{field}: unknown terrain types {unknown}; this grid has {list(self.grid_type_names)}")
+        return np.array([by_name.get(n, default) for n in self.grid_type_names], np.float64)
+
     def _type_probs(self, weights: dict | None) -> np.ndarray | None:
         """EnvConfig.terrain_type_weights as one probability per grid column (None: uniform)."""
         if weights is None:
             return None
-        unknown = sorted(set(weights) - set(self.grid_type_names))
-        if unknown:
-            raise ValueError(f"terrain_type_weights: unknown terrain types {unknown}; this grid has "
-                             f"{list(self.grid_type_names)}")
-        w = np.array([float(weights.get(n, 1.0)) for n in self.grid_type_names])
+        w = self._per_column("terrain_type_weights", weights, 1.0)
         if not w.sum() > 0:
             raise ValueError(f"terrain_type_weights: every type weighs 0 ({weights})")
         return w / w.sum()
@@ -136,15 +139,11 @@ class HexapodEnv(Env):
         """EnvConfig.terrain_min_level as one lowest level per grid column (None: 0 everywhere)."""
         if floors is None:
             return None
-        unknown = sorted(set(floors) - set(self.grid_type_names))
-        if unknown:
-            raise ValueError(f"terrain_min_level: unknown terrain types {unknown}; this grid has "
-                             f"{list(self.grid_type_names)}")
         top = self.terrain.grid_levels - 1
         high = {k: v for k, v in floors.items() if v > top}
         if high:
             raise ValueError(f"terrain_min_level: {high} above this grid's top level {top}")
-        return np.array([int(floors.get(n, 0)) for n in self.grid_type_names], np.int32)
+        return self._per_column("terrain_min_level", floors, 0).astype(np.int32)
 
     def level_floor(self, ttype: jax.Array) -> jax.Array:
         """The lowest curriculum level of grid column ``ttype`` (EnvConfig.terrain_min_level)."""
