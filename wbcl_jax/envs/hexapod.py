@@ -491,7 +491,7 @@ class HexapodEnv(Env):
             demote = fell | (walked < 0.5 * jnp.linalg.norm(info["cmd_travel"]))
         lvl = info["terrain_level"] + promote.astype(jnp.int32) - (demote & ~promote).astype(jnp.int32)
         top = self.terrain.grid_levels - 1
-        lo = self.level_floor(info["terrain_type"]) if self.terrain_min_levels is not None else 0
+        lo = self.level_floor(info["terrain_type"])  # EnvConfig.terrain_min_level (0 without)
         k = jax.random.fold_in(info["rng"], 7)
         lvl = jnp.where(lvl > top, jax.random.randint(k, (), lo, top + 1), lvl)
         return jnp.clip(lvl, lo, top)
