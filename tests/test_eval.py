@@ -15,6 +15,7 @@ import io
 import json
 import math
 import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -137,6 +138,9 @@ def test_table_rows_and_columns(evaluated, ckpts):
                    "hazard_collision", "hazard_torque", "hazard_slip_per_trial", "hazard_slip_loaded", "falls"])
     for r in rows:
         assert 0 <= float(r["slope_success"]) <= 1 and int(r["trials"]) == 1
+        for scene in ("slope", "stairs"):  # one trial: the interval of 0/1 or 1/1
+            lo, hi, rate = (float(r[f"{scene}_success{s}"]) for s in ("_lo", "_hi", ""))
+            assert (lo, hi) == pytest.approx((0.0, 0.793) if rate == 0 else (0.207, 1.0), abs=1e-3)
         assert float(r["highest_linear_mps"]) >= 0 and int(r["hazard_slip"]) >= 0
     eps = _csv(out / "table_episodes.csv")
     assert len(eps) == 3 * 4  # per method: two ramps, one slope and one stairs trial
@@ -145,6 +149,7 @@ def test_table_rows_and_columns(evaluated, ckpts):
         assert float(e["simulated_s"]) == pytest.approx(float(DURATION), abs=0.005)
     md = (out / "table.md").read_text()
     assert "| method | max linear (m/s) | max yaw (rad/s) | slopes | stairs | slippage | collision | torque |" in md
+    assert re.search(r"\| ours \| [^|]+ \| [^|]+ \| (0 % \(0-79\)|100 % \(21-100\)) \|", md)
     assert md.count("\n| ours |") == 1 and "machine:" in md and "![table_speed](table_speed.png)" in md
     assert "| ours |" in stdout and "| rma |" in stdout  # printed at the end
     meta = json.loads((out / "table.json").read_text())

@@ -230,6 +230,17 @@ def test_success_and_distance():
     assert M.distance_covered(log) == pytest.approx(0.9 * (2.0 - DT), abs=1e-9)
 
 
+def test_wilson_interval_of_success_rates():
+    lo, hi = M.wilson_interval(6, 10)
+    assert lo == pytest.approx(0.3127, abs=1e-3) and hi == pytest.approx(0.8318, abs=1e-3)
+    assert M.wilson_interval(0, 10)[0] == 0.0 and 0.25 < M.wilson_interval(0, 10)[1] < 0.3
+    assert M.wilson_interval(10, 10)[1] == 1.0 and M.wilson_interval(10, 10)[0] < 1.0
+    a, b = M.wilson_interval(60, 100)
+    assert lo < a < 0.6 < b < hi  # more trials, a narrower interval around the same rate
+    with pytest.raises(ValueError, match="successes"):
+        M.wilson_interval(11, 10)
+
+
 def test_summary_is_finite_for_a_gait():
     s = M.summary(gait_log())
     assert s["hazard_slip"] == 0 and s["slip_per_stride_mm"] == pytest.approx(6.0, abs=0.25)

@@ -350,6 +350,9 @@ def run_table(opts: EvalOptions) -> Result:
                    "slope_success": float(np.mean([r["success"] for r in course["slope"]])),
                    "stairs_success": float(np.mean([r["success"] for r in course["stairs"]])),
                    "trials": n}
+            for scene in ("slope", "stairs"):
+                k = int(sum(r["success"] for r in course[scene]))
+                row[f"{scene}_success_lo"], row[f"{scene}_success_hi"] = M.wilson_interval(k, len(course[scene]))
             for k in ("slip", "collision", "torque", "slip_loaded"):
                 tot = int(sum(r[f"hazard_{k}"] for r in trials))
                 row[f"hazard_{k}"] = tot
@@ -373,6 +376,7 @@ def run_table(opts: EvalOptions) -> Result:
         f"hazards are counted up to the goal)" + (
             f"; steered by the operator (heading held towards the centre line, yaw rate within "
             f"+-{opts.operator.max_yaw_rate:g} rad/s)" if opts.operator is not None else "; not steered"),
+        "success rates: the share of trials, in brackets its 95 % Wilson score interval",
         f"hazards: totals over the {2 * n} slope and stairs trials (per-trial means in the CSV); slippage counts a "
         f"foot within {opts.metric.safety.contact_distance * 1e3:g} mm of the terrain as in contact (the training "
         f"rule), loaded slips only one also pushed by more than {opts.metric.loaded_force:g} N",

@@ -328,6 +328,20 @@ def success(log, goal_x: float) -> bool:
     return bool(np.max(np.asarray(log.base_pos, float)[:, 0]) >= goal_x)
 
 
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success rate (95 % at z = 1.96).
+
+    Ten course trials leave a wide interval (6 of 10: 31-83 %), so two rows of Table IV are told
+    apart only where their intervals separate; Wilson's stays inside [0, 1] and is not empty at 0 or n.
+    """
+    if trials <= 0 or not 0 <= successes <= trials:
+        raise ValueError(f"wilson_interval needs 0 <= successes <= trials and trials > 0, got {successes}/{trials}")
+    p, n = successes / trials, trials
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
 def summary(log, cfg: MetricConfig = DEFAULT, joint_range=None) -> dict[str, float]:
     """The scalar metrics of one episode in one dict (hazards, tracking, gait, traversal)."""
     h = hazard_counts(log, joint_range, cfg)

@@ -31,10 +31,19 @@ def fmt(key: str, v) -> str:
     return str(v)
 
 
+def cell(key: str, row: dict) -> str:
+    """A row's cell; a success rate with its interval (row keys KEY_lo, KEY_hi) as '60 % (31-83)'."""
+    text = fmt(key, row.get(key, ""))
+    lo, hi = row.get(f"{key}_lo"), row.get(f"{key}_hi")
+    if key in PERCENT and isinstance(lo, float) and isinstance(hi, float) and math.isfinite(lo) and math.isfinite(hi):
+        text += f" ({100 * lo:.0f}-{100 * hi:.0f})"
+    return text
+
+
 def markdown_table(res: Result) -> str:
     head = "| " + " | ".join(h for _, h in res.columns) + " |"
     sep = "| " + " | ".join("---" for _ in res.columns) + " |"
-    body = ["| " + " | ".join(fmt(k, r.get(k, "")) for k, _ in res.columns) + " |" for r in res.rows]
+    body = ["| " + " | ".join(cell(k, r) for k, _ in res.columns) + " |" for r in res.rows]
     return "\n".join([head, sep, *body])
 
 
