@@ -197,7 +197,7 @@ def test_default_checkpoints_are_shipped_and_of_their_method():
 
     for method in ("ours", "e2e", "rma"):
         assert B.load_policy(None, method).cfg.networks.method == B.POLICY_METHOD[method]
-    assert B.DEFAULT_CHECKPOINTS["ours"] == "checkpoints/rough_air_stairs"
+    assert B.DEFAULT_CHECKPOINTS["ours"] == "checkpoints/rough_air_stairs_high"
 
 
 def test_unnamed_methods_without_checkpoints_are_skipped(ckpts, tmp_path, monkeypatch):

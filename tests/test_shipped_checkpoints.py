@@ -23,6 +23,7 @@ ROUGH_AIR_EST = REPO / "checkpoints" / "rough_air_est"
 ROUGH_AIR_CMD = REPO / "checkpoints" / "rough_air_cmd"
 ROUGH_AIR_DAGGER = REPO / "checkpoints" / "rough_air_dagger"
 ROUGH_AIR_STAIRS = REPO / "checkpoints" / "rough_air_stairs"
+ROUGH_AIR_STAIRS_HIGH = REPO / "checkpoints" / "rough_air_stairs_high"
 E2E = REPO / "checkpoints" / "e2e"
 RMA = REPO / "checkpoints" / "rma"
 
@@ -287,6 +288,30 @@ def test_rough_air_stairs_was_trained_as_its_config_says_on_the_sharp_riser_grid
     assert log[-1]["terrain/level_stairs_up"] > log[0]["terrain/level_stairs_up"] + 0.3
     pol = Policy.from_checkpoint(ROUGH_AIR_STAIRS)
     assert pol.cfg.env_config().tile_exit_ends_episode and pol.cfg.student.dagger_fraction == 0.25
+
+
+def test_rough_air_stairs_high_was_trained_as_its_config_says_from_rough_air_stairs():
+    """rough_air_stairs_high: two GPU chunks of experiments/rough_air_stairs_high.json from rough_air_stairs,
+    on the grid whose stairs tiles have the 1 m landing, its stairs-up column held at levels >= 6."""
+    from wbcl_jax.rl import config as config_lib
+    from wbcl_jax.rl.policy import Policy
+
+    meta = json.loads((ROUGH_AIR_STAIRS_HIGH / "meta.json").read_text())
+    cfg = config_lib.load(REPO / "experiments" / "rough_air_stairs_high.json")
+    shipped = config_lib.from_dict({**meta["config"], "log_every": cfg.log_every,
+                                    "keep_checkpoints": cfg.keep_checkpoints})
+    assert shipped == cfg and meta["kind"] == "learner"
+    assert meta["git_revision"].startswith("e889728")  # a tree with STAIRS_LANDING and terrain_min_level
+    before = json.loads((ROUGH_AIR_STAIRS / "meta.json").read_text())
+    assert meta["step"] > before["step"] and meta["env_steps"] > before["env_steps"]
+    log = [json.loads(line) for line in (ROUGH_AIR_STAIRS_HIGH / "metrics.jsonl").read_text().splitlines()]
+    assert log[0]["iteration"] == before["step"] + 1 and meta["step"] - 5 < log[-1]["iteration"] <= meta["step"]
+    assert all(r["terrain/level_stairs_up"] >= 6.0 for r in log)  # the column's floor held in every logged iteration
+    # the curriculum's tile counts: every stairs-up env at level >= 6, none below
+    stairs_up = [row[2] for row in meta["terrain_counts"]]
+    assert sum(stairs_up[:6]) == 0 and sum(stairs_up[6:]) > 1000
+    pol = Policy.from_checkpoint(ROUGH_AIR_STAIRS_HIGH)
+    assert pol.cfg.env_config().terrain_min_level == {"stairs_up": 6}
 
 
 def _mean_vx(log, start_s):

@@ -1,7 +1,7 @@
 """The methods of the paper's comparison (Table IV), each built as a deployment Controller.
 
     from wbcl_jax.baselines import make_controller
-    ctrl = make_controller("ours", "checkpoints/rough_air_stairs")          # policy + WBC deployment stack
+    ctrl = make_controller("ours", "checkpoints/rough_air_stairs_high")     # policy + WBC deployment stack
     ctrl = make_controller("ours", "checkpoints/flat", overrides={"fixed_friction": 0.2})
     ctrl = make_controller("e2e", "checkpoints/e2e")                     # policy + PD follower
     ctrl = make_controller("mpc_wbc")                                    # model-based, no checkpoint
@@ -27,7 +27,7 @@ METHODS = ("ours", "e2e", "rma", "mpc_wbc")
 POLICY_METHOD = {"ours": "wbcl", "e2e": "e2e", "rma": "rma"}
 REPO = pathlib.Path(__file__).resolve().parents[2]
 # ours: the shipped rough-terrain policy that climbs the 20 deg slope and the 12 cm stairs (checkpoints/README.md).
-DEFAULT_CHECKPOINTS = {"ours": "checkpoints/rough_air_stairs", "e2e": "checkpoints/e2e", "rma": "checkpoints/rma"}
+DEFAULT_CHECKPOINTS = {"ours": "checkpoints/rough_air_stairs_high", "e2e": "checkpoints/e2e", "rma": "checkpoints/rma"}
 
 
 class MissingCheckpoint(FileNotFoundError):

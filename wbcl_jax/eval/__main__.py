@@ -7,7 +7,7 @@
 
 Writes OUT/<experiment>.md, .csv, _episodes.csv, .json and PNG plots; prints each table at the end.
 Checkpoints: ``METHOD=DIR`` (ours, e2e, rma; ``policy`` for the one policy of friction / rom /
-followers), or a bare DIR for ``ours`` and ``policy``. Defaults: checkpoints/rough_air_stairs (ours),
+followers), or a bare DIR for ``ours`` and ``policy``. Defaults: checkpoints/rough_air_stairs_high (ours),
 checkpoints/e2e, checkpoints/rma; the single-policy experiments use checkpoints/flat, else ours'.
 A method without a checkpoint is skipped with a warning, unless ``--methods`` names it: then it is
 an error (exit status 2).
