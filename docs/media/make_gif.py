@@ -8,7 +8,7 @@ The README's GIFs, each one command:
         --out docs/media/rma_slope_steered.gif
     python docs/media/make_gif.py ours --checkpoint checkpoints/rough_air_dagger --scene slope \
         --follower-config experiments/deploy/flat_stiff.toml --out docs/media/ours_slope_steered.gif
-    python docs/media/make_gif.py ours --checkpoint checkpoints/rough_air_stairs --scene stairs --duration 15 \
+    python docs/media/make_gif.py ours --checkpoint checkpoints/rough_air_stairs_high --scene stairs --duration 15 \
         --trial 1 --follower-config experiments/deploy/flat_stiff.toml --out docs/media/ours_stairs_steered.gif
 
 Without ``--walk`` the episode is a Table IV course trial: stand 0.5 s, then 0.5 m/s steered by the eval's
