@@ -18,6 +18,7 @@ def main(argv=None):
     p.add_argument("--follower-config", default="experiments/deploy/flat_stiff.toml")
     p.add_argument("--starts", type=float, nargs="+", default=[0.0, 0.7], help="start x of the trunk [m]")
     p.add_argument("--trials", type=int, default=5)
+    p.add_argument("--first", type=int, default=0, help="first trial index (Table IV's trials are 0-9)")
     p.add_argument("--duration", type=float, default=15.0)
     a = p.parse_args(argv)
 
@@ -32,8 +33,10 @@ def main(argv=None):
     cfg = cfg_lib.load_deploy_config(a.follower_config, spec=robot.robot_spec(robot.load_model("flat")))
     ctrl = PolicyController.from_config(Policy.from_checkpoint(a.checkpoint), cfg)
     print("| start x (m) | trial | reached the top | fell (s) | highest x (m) |\n| --- | --- | --- | --- | --- |")
+    lines = []
     for x0 in a.starts:
-        for trial in range(a.trials):
+        tops = []
+        for trial in range(a.first, a.first + a.trials):
             kw = course_trial("stairs", trial, operator=Operator())
             init = kw["init"] or {"xy": (0.0, 0.0), "yaw": 0.0}
             kw["init"] = {**init, "xy": (x0, init["xy"][1])}
@@ -42,6 +45,18 @@ def main(argv=None):
             top = not log.fell and log.base_pos[-1, 0] >= goal_x("stairs")
             fell = f"{log.fall_time:.2f}" if log.fell else "-"
             print(f"| {x0:.2f} | {trial} | {'yes' if top else 'no'} | {fell} | {log.base_pos[:, 0].max():.2f} |", flush=True)
+            tops.append(top)
+        lines.append(summary_line(x0, tops))
+    print("", *lines, sep="\n")
+
+
+def summary_line(x0: float, tops) -> str:
+    """'start x 0.00 m: 19 of 30 reached the top, 63 % (46-78)', the interval Table IV's (Wilson, 95 %)."""
+    from wbcl_jax.eval.metrics import wilson_interval
+
+    k, n = int(sum(bool(t) for t in tops)), len(tops)
+    lo, hi = wilson_interval(k, n)
+    return f"start x {x0:.2f} m: {k} of {n} reached the top, {100 * k / n:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})"
 
 
 if __name__ == "__main__":

@@ -376,3 +376,15 @@ def test_plant_options_reach_every_episode(monkeypatch):
     runner = E.Runner("t", 1, False, None, opts.plant())
     runner.run(StandController(), "flat", np.zeros(3), 0.02, label="stand", scenario="s")
     assert seen == [opts.plant()] and len(runner.records) == 1
+
+
+def test_stairs_study_summary_line_counts_tops_with_the_tables_interval():
+    import importlib.util
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "stairs_approach_study.py"
+    spec = importlib.util.spec_from_file_location("stairs_study", path)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    tops = [True] * 19 + [False] * 11
+    assert study.summary_line(0.0, tops) == "start x 0.00 m: 19 of 30 reached the top, 63 % (46-78)"
+    assert study.summary_line(0.7, [False, False]).startswith("start x 0.70 m: 0 of 2 reached the top, 0 % (0-")
