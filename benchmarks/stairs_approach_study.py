@@ -28,6 +28,7 @@ def main(argv=None):
     from wbcl_jax.deploy.interface import run_episode
     from wbcl_jax.deploy.operator import Operator
     from wbcl_jax.eval.experiments import course_trial, goal_x
+    from wbcl_jax.eval.metrics import success
     from wbcl_jax.rl.policy import Policy
 
     cfg = cfg_lib.load_deploy_config(a.follower_config, spec=robot.robot_spec(robot.load_model("flat")))
@@ -42,7 +43,7 @@ def main(argv=None):
             kw["init"] = {**init, "xy": (x0, init["xy"][1])}
             log = run_episode(ctrl, "stairs", duration=a.duration, control_dt=cfg.control_dt,
                               plant=cfg.plant_options(), noise=cfg.noise, **kw)
-            top = not log.fell and log.base_pos[-1, 0] >= goal_x("stairs")
+            top = success(log, goal_x("stairs"))  # Table IV's rule
             fell = f"{log.fall_time:.2f}" if log.fell else "-"
             print(f"| {x0:.2f} | {trial} | {'yes' if top else 'no'} | {fell} | {log.base_pos[:, 0].max():.2f} |", flush=True)
             tops.append(top)
