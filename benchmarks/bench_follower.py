@@ -181,6 +181,16 @@ def bench_single(m, spec, wbc, reps, spread=0.3):
     return out
 
 
+def base_config(stack: str, experiment: str | None = None):
+    """The follower benchmarked: a training config's (TRAINING_CONFIG with its 'wbc' applied), else the stack's
+    default (the deployment stack at the training's 50 Hz, so both stacks see the same problems)."""
+    if experiment:
+        from wbcl_jax.rl import config as rl_config
+
+        return rl_config.load(experiment).follower_config()
+    return TRAINING_CONFIG if stack == "training" else dataclasses.replace(DEPLOYMENT_CONFIG, control_dt=0.02)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--envs", type=int, default=4096)
@@ -200,14 +210,19 @@ def main():
     ap.add_argument("--batch-stop", default=None,
                     help="comma list of FollowerConfig.batch_stop fractions to time in turn (batched only), "
                          "e.g. 0,0.02,0.05; with --max-iter, every pair")
+    ap.add_argument("--experiment", default=None,
+                    help="training config JSON: start from its follower (TRAINING_CONFIG with its 'wbc' applied: "
+                         "gains, torque cap, caps) instead of TRAINING_CONFIG; training stack only")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
+    if a.experiment and a.stack != "training":
+        ap.error("--experiment gives a training follower; it needs --stack training")
     if a.quick:
         a.envs, a.reps = 2, 5
     m = load_model("flat")
     spec = robot_spec(m)
-    base = TRAINING_CONFIG if a.stack == "training" else dataclasses.replace(DEPLOYMENT_CONFIG, control_dt=0.02)
-    cfg = dataclasses.replace(base, eliminate_dynamics=not a.no_eliminate, fast_path=a.fast_path == "on",
+    cfg = dataclasses.replace(base_config(a.stack, a.experiment), eliminate_dynamics=not a.no_eliminate,
+                              fast_path=a.fast_path == "on",
                               block_rank={"on": True, "off": False, "auto": None}[a.block_rank])
     if a.max_iter or a.batch_stop:
         # One batched row per (cap, stop), same states and targets, same process (the speed/accuracy trade).
@@ -222,14 +237,18 @@ def main():
                 print(f"max_iter {cap:3d} batch_stop {stop:.3f}: follower {b['follower_ms']:.3f} ms, mean iterations "
                       f"{b['mean_iterations']:.1f}, status {b['status_counts']}, fast path {100 * b['fast_accepted']:.0f} %",
                       flush=True)
-        write_json(a.out, dict(machine(), stack=a.stack, target_spread=a.target_spread, sweep=rows))
+                # after every row, so a run stopped by its time cap keeps the rows it finished
+                write_json(a.out, dict(machine(), stack=a.stack, target_spread=a.target_spread,
+                                       experiment=a.experiment, kp=cfg.kp, kd=cfg.kd, torque_cap=cfg.torque_cap,
+                                       sweep=rows))
         return
     wbc = WholeBodyFollower(spec, cfg)
     dev = jax.devices()[0]
     res = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
                machine=platform.processor() or platform.machine(), stack=a.stack,
                eliminate=not a.no_eliminate, fast_path=a.fast_path, block_rank=a.block_rank,
-               target_spread=a.target_spread,
+               target_spread=a.target_spread, experiment=a.experiment,
+               kp=cfg.kp, kd=cfg.kd, torque_cap=cfg.torque_cap, max_iter=cfg.max_iter, batch_stop=cfg.batch_stop,
                qp_levels=[list(l) for l in wbc.qp_levels])
     res["batched"] = bench_batched(m, spec, wbc, a.envs, a.reps, a.target_spread, a.only_follower)
     if not a.no_single:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import os
 import platform
 import time
 
@@ -59,6 +60,13 @@ def _fmt(v):
 
 
 def write_json(path: str | None, payload: dict) -> None:
+    """Write atomically (a temporary file renamed into place): a run killed mid-write keeps the last file."""
     if path:
-        with open(path, "w") as fh:
-            json.dump(payload, fh, indent=2)
+        tmp = f"{path}.tmp"
+        try:
+            with open(tmp, "w") as fh:
+                json.dump(payload, fh, indent=2)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)

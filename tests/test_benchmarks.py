@@ -1,0 +1,34 @@
+"""The benchmark scripts' own helpers (benchmarks/ is not a package: put it on sys.path)."""
+import json
+import pathlib
+import sys
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import common  # noqa: E402
+
+
+def test_write_json_is_atomic(tmp_path):
+    p = tmp_path / "r.json"
+    common.write_json(str(p), {"rows": [1, 2]})
+    assert json.loads(p.read_text()) == {"rows": [1, 2]}
+    # a payload that fails half-way through serialising leaves the previous file whole
+    with pytest.raises(TypeError):
+        common.write_json(str(p), {"rows": [3], "bad": object()})
+    assert json.loads(p.read_text()) == {"rows": [1, 2]} and not (tmp_path / "r.json.tmp").exists()
+    common.write_json(None, {"ignored": True})  # no path: nothing written
+
+
+def test_bench_follower_uses_the_experiments_follower():
+    import bench_follower
+
+    from wbcl_jax.follower.config import TRAINING_CONFIG
+
+    c = bench_follower.base_config("training", str(REPO / "experiments" / "rough_air_stairs_high.json"))
+    assert (c.kp, c.kd, c.torque_cap, c.max_iter, c.batch_stop) == (1000.0, 60.0, 20.0, 5, 0.05)
+    assert bench_follower.base_config("training") == TRAINING_CONFIG
+    d = bench_follower.base_config("deployment")
+    assert d.control_dt == 0.02 and d.stack != TRAINING_CONFIG.stack
