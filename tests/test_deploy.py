@@ -550,6 +550,10 @@ def test_example_configs_load(spec):
     assert caps["_nocap"].torque_cap is None
     k = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / "flat_stiff_k1250.toml", spec=spec).follower_config
     assert (k.kp, k.kd, k.torque_cap) == (1250.0, 67.0, 20.0)
+    # the deployment-stiffness sweep: the trained gains scaled at their damping ratio (kd ~ sqrt(kp)), cap kept
+    for kp in (1500, 3000, 4000):
+        f = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / f"flat_stiff_k{kp}.toml", spec=spec).follower_config
+        assert f.kp == kp and f.torque_cap == 20.0 and abs(f.kd - 60.0 * (kp / 1000.0) ** 0.5) < 0.1
 
 
 @pytest.mark.parametrize("d, field", [
