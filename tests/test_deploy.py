@@ -554,6 +554,8 @@ def test_example_configs_load(spec):
     for kp in (1500, 3000, 4000):
         f = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / f"flat_stiff_k{kp}.toml", spec=spec).follower_config
         assert f.kp == kp and f.torque_cap == 20.0 and abs(f.kd - 60.0 * (kp / 1000.0) ** 0.5) < 0.1
+    mu = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / "stiff_tracking_mu04.toml", spec=spec).follower_config
+    assert (mu.kp, mu.kd, mu.torque_cap, mu.fixed_friction, mu.stack) == (2000.0, 90.0, 20.0, 0.4, fc.stack)
 
 
 @pytest.mark.parametrize("d, field", [
