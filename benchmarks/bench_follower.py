@@ -224,6 +224,7 @@ def main():
     cfg = dataclasses.replace(base_config(a.stack, a.experiment), eliminate_dynamics=not a.no_eliminate,
                               fast_path=a.fast_path == "on",
                               block_rank={"on": True, "off": False, "auto": None}[a.block_rank])
+    followed = dict(experiment=a.experiment, kp=cfg.kp, kd=cfg.kd, torque_cap=cfg.torque_cap)  # recorded in the JSON
     if a.max_iter or a.batch_stop:
         # One batched row per (cap, stop), same states and targets, same process (the speed/accuracy trade).
         caps = [int(v) for v in a.max_iter.split(",")] if a.max_iter else [cfg.max_iter]
@@ -238,17 +239,14 @@ def main():
                       f"{b['mean_iterations']:.1f}, status {b['status_counts']}, fast path {100 * b['fast_accepted']:.0f} %",
                       flush=True)
                 # after every row, so a run stopped by its time cap keeps the rows it finished
-                write_json(a.out, dict(machine(), stack=a.stack, target_spread=a.target_spread,
-                                       experiment=a.experiment, kp=cfg.kp, kd=cfg.kd, torque_cap=cfg.torque_cap,
-                                       sweep=rows))
+                write_json(a.out, dict(machine(), stack=a.stack, target_spread=a.target_spread, **followed, sweep=rows))
         return
     wbc = WholeBodyFollower(spec, cfg)
     dev = jax.devices()[0]
     res = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
                machine=platform.processor() or platform.machine(), stack=a.stack,
                eliminate=not a.no_eliminate, fast_path=a.fast_path, block_rank=a.block_rank,
-               target_spread=a.target_spread, experiment=a.experiment,
-               kp=cfg.kp, kd=cfg.kd, torque_cap=cfg.torque_cap, max_iter=cfg.max_iter, batch_stop=cfg.batch_stop,
+               target_spread=a.target_spread, **followed, max_iter=cfg.max_iter, batch_stop=cfg.batch_stop,
                qp_levels=[list(l) for l in wbc.qp_levels])
     res["batched"] = bench_batched(m, spec, wbc, a.envs, a.reps, a.target_spread, a.only_follower)
     if not a.no_single:

@@ -13,8 +13,10 @@ import argparse
 
 
 def main(argv=None):
+    from wbcl_jax.baselines import DEFAULT_CHECKPOINTS
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", default="checkpoints/rough_air_stairs_high")
+    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINTS["ours"])
     p.add_argument("--follower-config", default="experiments/deploy/flat_stiff.toml")
     p.add_argument("--starts", type=float, nargs="+", default=[0.0, 0.7], help="start x of the trunk [m]")
     p.add_argument("--trials", type=int, default=5)

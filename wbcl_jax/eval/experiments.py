@@ -347,12 +347,11 @@ def run_table(opts: EvalOptions) -> Result:
             trials = course["slope"] + course["stairs"]
             row = {"method": m, "checkpoint": ckpts[m],
                    "highest_linear_mps": lin["highest_linear"], "highest_yaw_radps": yaw["highest_yaw"],
-                   "slope_success": float(np.mean([r["success"] for r in course["slope"]])),
-                   "stairs_success": float(np.mean([r["success"] for r in course["stairs"]])),
                    "trials": n}
-            for scene in ("slope", "stairs"):
-                k = int(sum(r["success"] for r in course[scene]))
-                row[f"{scene}_success_lo"], row[f"{scene}_success_hi"] = M.wilson_interval(k, len(course[scene]))
+            for scene in ("slope", "stairs"):  # the rate and its Wilson interval from one count
+                k, total = int(sum(r["success"] for r in course[scene])), len(course[scene])
+                row[f"{scene}_success"] = k / total
+                row[f"{scene}_success_lo"], row[f"{scene}_success_hi"] = M.wilson_interval(k, total)
             for k in ("slip", "collision", "torque", "slip_loaded"):
                 tot = int(sum(r[f"hazard_{k}"] for r in trials))
                 row[f"hazard_{k}"] = tot

@@ -24,6 +24,8 @@ import sys
 
 import numpy as np
 
+from wbcl_jax.baselines import DEFAULT_CHECKPOINTS
+
 COLUMNS = ("level", "fell", "fall_time_s", "walked_m", "climbed_m", "asked_m", "exit_time_s", "next_level")
 
 
@@ -113,7 +115,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m wbcl_jax.eval.tiles",
                                 description=__doc__.split("\n\n")[2].replace("\n", " "),
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--checkpoint", default="checkpoints/rough_air_stairs_high", help="checkpoint or learner directory")
+    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINTS["ours"], help="checkpoint or learner directory")
     p.add_argument("--type", default="stairs_up", help="terrain type (a grid column)")
     p.add_argument("--levels", default="0,1,2,3,4,5,6,7,8,9", help="comma-separated levels")
     p.add_argument("--per", type=int, default=1, help="episodes per level")
