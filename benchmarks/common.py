@@ -62,6 +62,7 @@ def _fmt(v):
 def write_json(path: str | None, payload: dict) -> None:
     """Write atomically (a temporary file renamed into place): a run killed mid-write keeps the last file."""
     if path:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         tmp = f"{path}.tmp"
         try:
             with open(tmp, "w") as fh:

@@ -32,3 +32,27 @@ def test_bench_follower_uses_the_experiments_follower():
     assert bench_follower.base_config("training") == TRAINING_CONFIG
     d = bench_follower.base_config("deployment")
     assert d.control_dt == 0.02 and d.stack != TRAINING_CONFIG.stack
+
+
+def test_trace_summary_reads_a_profiler_trace(tmp_path):
+    import jax
+    import jax.numpy as jnp
+    import trace_summary
+
+    f = jax.jit(lambda x: jnp.linalg.cholesky(x @ jnp.swapaxes(x, -1, -2) + jnp.eye(8)))
+    x = jnp.ones((4, 8, 8))
+    jax.block_until_ready(f(x))
+    with jax.profiler.trace(str(tmp_path), create_perfetto_trace=True):
+        for _ in range(2):
+            jax.block_until_ready(f(x))
+    s = trace_summary.summarise(str(tmp_path), top=5, device_filter="no-such-process")
+    assert s["device_events"] > 0 and 0 < len(s["top_ops"]) <= 5
+    assert all(r["busy_ms"] <= r["span_ms"] + 1e-9 for r in s["threads"])
+    with pytest.raises(FileNotFoundError):
+        trace_summary.summarise(str(tmp_path / "empty"))
+
+
+def test_busy_time_counts_overlaps_once():
+    import trace_summary
+
+    assert trace_summary.busy_us([(0, 10), (2, 3), (8, 4), (20, 1)]) == 13.0
