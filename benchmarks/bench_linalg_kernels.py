@@ -1,0 +1,84 @@
+"""In-program cost of the batched small linear-algebra kernels the HQP issues, per kernel.
+
+    python benchmarks/bench_linalg_kernels.py --batch 4096 --n 36 --out kernels.json
+
+FACTS.md's table times one jitted call per batch, so each entry includes a dispatch and a sync.
+Here each op runs ``--chain`` times in sequence inside one ``fori_loop`` of one program (each step
+depends on the last, so nothing overlaps or is hoisted), and the time per step is what one such
+kernel costs inside the follower's program. The same chain of a fused elementwise rank-one update
+on the (batch, n, n) array is the baseline: what an op costs when it is a single fused kernel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+
+from common import machine, write_json
+
+
+def chain(step, x0, k):
+    return jax.jit(lambda x: jax.lax.fori_loop(0, k, lambda i, x: step(x), x))
+
+
+def per_step_us(fn, x, reps=5):
+    jax.block_until_ready(fn(x))
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(x))
+        ts.append(time.perf_counter() - t0)
+    return sorted(ts)[len(ts) // 2]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", default="4096,16384")
+    ap.add_argument("--n", default="18,36")
+    ap.add_argument("--chain", type=int, default=50)
+    ap.add_argument("--dtype", default="float32")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    dt = jnp.dtype(a.dtype)
+    res = dict(machine(), chain=a.chain, dtype=a.dtype, rows=[])
+    for B in [int(v) for v in a.batch.split(",")]:
+        for n in [int(v) for v in a.n.split(",")]:
+            key = jax.random.PRNGKey(0)
+            M = jax.random.normal(key, (B, n, n), dt) / jnp.sqrt(n)
+            S = M @ jnp.swapaxes(M, -1, -2) + n * jnp.eye(n, dtype=dt)  # SPD, well conditioned
+            eye = jnp.eye(n, dtype=dt)
+            # Each step maps an SPD matrix to an SPD matrix of the same scale, so the chain stays finite.
+            ops = {
+                "rank1_fused": lambda S: S + 1e-3 * (S[..., :, :1] * S[..., :1, :]) / S[..., :1, :1] - 1e-3 * S,
+                "matmul": lambda S: 0.5 * (S @ S) / n + 0.5 * S,
+                "matvec": lambda S: S + 1e-6 * jnp.einsum("bij,bj->bi", S, S[..., 0])[..., None],
+                "cholesky": lambda S: S + 1e-6 * jnp.linalg.cholesky(S),
+                "trsm": lambda S: S + 1e-6 * solve_triangular(jnp.tril(S) + n * eye, S, lower=True),
+                "cholesky+2trsv": lambda S: S + 1e-6 * jax.scipy.linalg.cho_solve(
+                    (jnp.linalg.cholesky(S), True), S[..., :1]),
+                "eigh": lambda S: S + 1e-6 * jnp.linalg.eigh(S)[1],
+                "argmin+gather": lambda S: S + 1e-6 * jnp.take_along_axis(
+                    S, jnp.argmin(S[..., 0], -1)[:, None, None] * jnp.ones((1, 1, n), jnp.int32), 1),
+            }
+            for name, op in ops.items():
+                f = chain(op, S, a.chain)
+                t0 = time.perf_counter()
+                try:
+                    jax.block_until_ready(f(S))
+                except Exception as e:  # noqa: BLE001 - record and go on
+                    print(f"batch {B} n {n} {name}: failed {type(e).__name__}: {e}", flush=True)
+                    continue
+                c = time.perf_counter() - t0
+                t = per_step_us(f, S)
+                row = dict(batch=B, n=n, op=name, us_per_kernel=t * 1e6 / a.chain, compile_s=c)
+                res["rows"].append(row)
+                print(f"batch {B:6d} n {n:3d} {name:16s} {row['us_per_kernel']:9.1f} us a step", flush=True)
+                write_json(a.out, res)
+
+
+if __name__ == "__main__":
+    main()
