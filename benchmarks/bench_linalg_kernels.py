@@ -12,6 +12,8 @@ on the (batch, n, n) array is the baseline: what an op costs when it is a single
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
 import jax
@@ -19,6 +21,20 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
 from common import machine, write_json
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "wip"))  # Pallas prototypes
+
+
+def _pallas_cholesky(S):
+    from pallas_chol import cholesky  # a prototype: one Triton program per matrix
+
+    return cholesky(S, interpret=jax.default_backend() == "cpu")
+
+
+def _pallas_trsm(L, B):
+    from pallas_chol import solve_lower  
+
+    return solve_lower(L, B, interpret=jax.default_backend() == "cpu")
 
 
 def chain(step, x0, k):
@@ -60,6 +76,8 @@ def main():
                 "trsm": lambda S: S + 1e-6 * solve_triangular(jnp.tril(S) + n * eye, S, lower=True),
                 "cholesky+2trsv": lambda S: S + 1e-6 * jax.scipy.linalg.cho_solve(
                     (jnp.linalg.cholesky(S), True), S[..., :1]),
+                "pallas_cholesky": lambda S: S + 1e-6 * _pallas_cholesky(S),
+                "pallas_trsm": lambda S: S + 1e-6 * _pallas_trsm(jnp.tril(S) + n * eye, S),
                 "eigh": lambda S: S + 1e-6 * jnp.linalg.eigh(S)[1],
                 "argmin+gather": lambda S: S + 1e-6 * jnp.take_along_axis(
                     S, jnp.argmin(S[..., 0], -1)[:, None, None] * jnp.ones((1, 1, n), jnp.int32), 1),
