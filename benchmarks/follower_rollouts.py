@@ -34,15 +34,16 @@ from wbcl_jax.follower.config import TRAINING_CONFIG  # noqa: E402
 from wbcl_jax.follower.wbc import WholeBodyFollower  # noqa: E402
 
 
-def follower(kind, tie_break=None, **overrides):
-    """The env's follower: None (PD) or the training-config WBC with ``overrides``; ``tie_break``
-    (the --tie-break list) replaces the config's tie-break level unless None."""
+def follower(kind, tie_break=None, base=None, **overrides):
+    """The env's follower: None (PD) or the training-config WBC (``base``: another FollowerConfig)
+    with ``overrides``; ``tie_break`` (the --tie-break list) replaces the config's tie-break level
+    unless None."""
     if kind == "pd":
         return None  # the env's default PD follower
     if tie_break is not None:
         overrides["tie_break"] = tuple(tie_break)
     spec = robot_lib.robot_spec(robot_lib.load_model("flat"))
-    return WholeBodyFollower(spec, dataclasses.replace(TRAINING_CONFIG, **overrides))
+    return WholeBodyFollower(spec, dataclasses.replace(base or TRAINING_CONFIG, **overrides))
 
 
 def stand(a):
@@ -66,19 +67,28 @@ def policy(a):
 
     pol = Policy.from_checkpoint(a.checkpoint)
     cfg = replace(pol.cfg.env_config(), commands={"fixed": (a.command, 0.0, 0.0)})
-    env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", a.tie_break, kp=a.kp, kd=a.kd,
-                                            horizon_periods=a.horizon_periods,
-                                            fast_iters=a.fast_iters, warm_start=a.warm_start,
-                                            max_iter=a.max_iter, batch_stop=a.batch_stop))
+    base = None
+    if a.experiment:
+        from wbcl_jax.rl import config as rl_config
+
+        base = rl_config.load(a.experiment).follower_config()
+    # Options left unset keep the base config's value (TRAINING_CONFIG's, or the experiment's).
+    given = dict(kp=a.kp, kd=a.kd, horizon_periods=a.horizon_periods, fast_iters=a.fast_iters,
+                 warm_start=a.warm_start, max_iter=a.max_iter, batch_stop=a.batch_stop)
+    env = HexapodEnv(cfg, follower=follower("pd" if a.kp == 0 else "wbc", a.tie_break, base,
+                                            **{k: v for k, v in given.items() if v is not None}))
     t0 = time.time()
     m = viz.rollout(env, 100, num_envs=32, act_fn=viz.policy_act_fn(pol)).metrics
     it = m["follower_iterations"]
-    print(f"{a.checkpoint} command {a.command} m/s, kp {a.kp} kd {a.kd} T2 horizon {a.horizon_periods} periods, "
-          f"fast_iters {a.fast_iters}, warm start {a.warm_start}, max_iter {a.max_iter}, batch_stop {a.batch_stop}, "
-          f"tie-break {env.follower.config.tie_break if a.kp else '-'}: terminations {m['terminated'].sum():.0f}, "
+    fc = env.follower.config if a.kp != 0 else None
+    desc = "PD follower" if fc is None else (
+        f"kp {fc.kp} kd {fc.kd} cap {fc.torque_cap} T2 horizon {fc.horizon_periods} periods, fast_iters {fc.fast_iters}, "
+        f"warm start {fc.warm_start}, max_iter {fc.max_iter}, batch_stop {fc.batch_stop}, tie-break {fc.tie_break}")
+    print(f"{a.checkpoint} command {a.command} m/s, {desc}: terminations {m['terminated'].sum():.0f}, "
           f"velocity error (2nd half) {m['lin_vel_error'][50:].mean():.3f} m/s, iterations mean {it.mean():.2f} "
           f"p90 {np.percentile(it, 90):.0f} max {it.max():.0f}, fast path {np.mean(it == 0):.2f}, "
           f"mean max torque {m['max_torque'].mean():.1f} N m, {time.time() - t0:.0f} s")
+    return m
 
 
 def main(argv=None):
@@ -96,18 +106,20 @@ def main(argv=None):
     s.add_argument("--steps", type=int, default=60, help="policy steps (50 Hz)")
     q = sub.add_parser("policy")
     q.add_argument("--checkpoint", required=True)
-    q.add_argument("--kp", type=float, default=TRAINING_CONFIG.kp, help="T4 gain [1/s^2]; 0: PD follower")
-    q.add_argument("--kd", type=float, default=TRAINING_CONFIG.kd)
+    q.add_argument("--experiment", default=None,
+                   help="training config JSON whose follower (gains, torque cap, tie-break) the overrides start from")
+    q.add_argument("--kp", type=float, default=None, help="T4 gain [1/s^2] (default: the config's); 0: PD follower")
+    q.add_argument("--kd", type=float, default=None)
     q.add_argument("--command", type=float, default=0.5, help="forward velocity command [m/s]")
-    q.add_argument("--horizon-periods", type=int, default=TRAINING_CONFIG.horizon_periods,
+    q.add_argument("--horizon-periods", type=int, default=None,
                    help="T2's deceleration horizon in follower periods (flat_stiff.json: 1)")
-    q.add_argument("--fast-iters", type=int, default=TRAINING_CONFIG.fast_iters,
+    q.add_argument("--fast-iters", type=int, default=None,
                    help="FollowerConfig.fast_iters: primal-dual guess steps per level (0: off)")
-    q.add_argument("--warm-start", action="store_true",
+    q.add_argument("--warm-start", action="store_const", const=True, default=None,
                    help="FollowerConfig.warm_start: carry the working sets from one solve to the next")
-    q.add_argument("--max-iter", type=int, default=TRAINING_CONFIG.max_iter,
+    q.add_argument("--max-iter", type=int, default=None,
                    help="FollowerConfig.max_iter: active-set iterations per level (capped: a feasible iterate)")
-    q.add_argument("--batch-stop", type=float, default=TRAINING_CONFIG.batch_stop,
+    q.add_argument("--batch-stop", type=float, default=None,
                    help="FollowerConfig.batch_stop: a level of the batch ends once at most this fraction iterates")
     for sp in (s, q):
         sp.add_argument("--tie-break", nargs="*", default=None, metavar="TASK",
