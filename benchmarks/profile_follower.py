@@ -27,12 +27,13 @@ from mujoco import mjx
 
 
 def batch(m, spec, wbc, n, spread):
+    """A no-argument call of the jitted, vmapped follower on ``n`` standing states and targets."""
     mx = mjx.put_model(m)
     dx = standing_data(m, spec, n)
     inp = make_inputs(spec, wbc, n, spread)
     fs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), wbc.init_state())
     f = jax.jit(jax.vmap(lambda d, i, s: wbc(mx, d, i, s)))
-    return (lambda: f(dx, inp, fs)), f
+    return lambda: f(dx, inp, fs)
 
 
 def main():
@@ -56,7 +57,7 @@ def main():
     if a.trace_envs and a.trace_envs not in sizes:
         sizes.append(a.trace_envs)
     for n in sizes:
-        call, _ = batch(m, spec, wbc, n, a.target_spread)
+        call = batch(m, spec, wbc, n, a.target_spread)
         t0 = time.perf_counter()
         _, st = jax.block_until_ready(call())
         compile_s = time.perf_counter() - t0
