@@ -5,8 +5,9 @@
 FACTS.md's table times one jitted call per batch, so each entry includes a dispatch and a sync.
 Here each op runs ``--chain`` times in sequence inside one ``fori_loop`` of one program (each step
 depends on the last, so nothing overlaps or is hoisted), and the time per step is what one such
-kernel costs inside the follower's program. The same chain of a fused elementwise rank-one update
-on the (batch, n, n) array is the baseline: what an op costs when it is a single fused kernel.
+op costs inside the follower's program, plus the elementwise update that feeds the next step. The
+same chain of that kind of update alone (a fused rank-one update of the (batch, n, n) array) is the
+baseline: what a step costs when it is a single fused kernel.
 """
 
 from __future__ import annotations
