@@ -74,13 +74,18 @@ def _solver_summary(st):
                 status_counts=np.bincount(np.asarray(st.info.status), minlength=3).tolist())
 
 
-def bench_batched(m, spec, wbc, n, reps, spread=0.3, only_follower=False):
+def batched_follower(m, spec, wbc, n, spread=0.3):
+    """``(mx, dx, inp, fs, follower)``: ``n`` standing states, their targets (``make_inputs``), the initial
+    follower states, and the follower jitted and vmapped over them: ``follower(dx, inp, fs)``."""
     mx = mjx.put_model(m)
     dx = standing_data(m, spec, n)
     inp = make_inputs(spec, wbc, n, spread)
     fs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), wbc.init_state())
+    return mx, dx, inp, fs, jax.jit(jax.vmap(lambda d, i, s: wbc(mx, d, i, s)))
 
-    follower = jax.jit(jax.vmap(lambda d, i, s: wbc(mx, d, i, s)))
+
+def bench_batched(m, spec, wbc, n, reps, spread=0.3, only_follower=False):
+    mx, dx, inp, fs, follower = batched_follower(m, spec, wbc, n, spread)
 
     def phys1(d, tau):
         d = d.replace(ctrl=tau)

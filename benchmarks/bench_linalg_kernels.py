@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
-from common import machine, write_json
+from common import machine, timeit, write_json
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "wip"))  # Pallas prototypes
 
@@ -33,23 +32,13 @@ def _pallas_cholesky(S):
 
 
 def _pallas_trsm(L, B):
-    from pallas_chol import solve_lower  
+    from pallas_chol import solve_lower
 
     return solve_lower(L, B, interpret=jax.default_backend() == "cpu")
 
 
-def chain(step, x0, k):
+def chain(step, k):
     return jax.jit(lambda x: jax.lax.fori_loop(0, k, lambda i, x: step(x), x))
-
-
-def per_step_us(fn, x, reps=5):
-    jax.block_until_ready(fn(x))
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(x))
-        ts.append(time.perf_counter() - t0)
-    return sorted(ts)[len(ts) // 2]
 
 
 def main():
@@ -84,15 +73,11 @@ def main():
                     S, jnp.argmin(S[..., 0], -1)[:, None, None] * jnp.ones((1, 1, n), jnp.int32), 1),
             }
             for name, op in ops.items():
-                f = chain(op, S, a.chain)
-                t0 = time.perf_counter()
                 try:
-                    jax.block_until_ready(f(S))
-                except Exception as e:  # noqa: BLE001 - record and go on
+                    t, c = timeit(chain(op, a.chain), S, repeats=5)
+                except Exception as e:  # noqa: BLE001 - a kernel that does not lower: record and go on
                     print(f"batch {B} n {n} {name}: failed {type(e).__name__}: {e}", flush=True)
                     continue
-                c = time.perf_counter() - t0
-                t = per_step_us(f, S)
                 row = dict(batch=B, n=n, op=name, us_per_kernel=t * 1e6 / a.chain, compile_s=c)
                 res["rows"].append(row)
                 print(f"batch {B:6d} n {n:3d} {name:16s} {row['us_per_kernel']:9.1f} us a step", flush=True)

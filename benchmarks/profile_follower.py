@@ -16,23 +16,17 @@ import argparse
 import time
 
 import jax
-import jax.numpy as jnp
 
-from bench_follower import base_config, make_inputs, standing_data, timeit, _solver_summary
+from bench_follower import base_config, batched_follower, timeit, _solver_summary
 from common import machine, write_json
 import trace_summary
 from wbcl_jax.follower.wbc import WholeBodyFollower
 from wbcl_jax.robot import load_model, robot_spec
-from mujoco import mjx
 
 
 def batch(m, spec, wbc, n, spread):
     """A no-argument call of the jitted, vmapped follower on ``n`` standing states and targets."""
-    mx = mjx.put_model(m)
-    dx = standing_data(m, spec, n)
-    inp = make_inputs(spec, wbc, n, spread)
-    fs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), wbc.init_state())
-    f = jax.jit(jax.vmap(lambda d, i, s: wbc(mx, d, i, s)))
+    _, dx, inp, fs, f = batched_follower(m, spec, wbc, n, spread)
     return lambda: f(dx, inp, fs)
 
 

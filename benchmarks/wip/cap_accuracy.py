@@ -1,25 +1,46 @@
-# CPU: the training follower's capped torques (max_iter 5, batch_stop 0.05) against a converged solve
-# (max_iter 60, no batch_stop) on the same float32 problems (bench_follower's stress problems).
-import dataclasses, pathlib, sys
+"""CPU: the training follower's capped torques (the stairs run's: max_iter 5, batch_stop 0.05) against a
+converged solve (max_iter 60, no batch_stop) on the same float32 stress problems (bench_follower's: 48
+standing states, targets up to 0.3 rad off the pose). docs/hqp.md, "How far the capped training follower
+lands from the HQP's answer".
+
+    python benchmarks/wip/cap_accuracy.py          # both from a cold start
+    python benchmarks/wip/cap_accuracy.py --warm   # both from the converged solve's working sets of the
+                                                   # same states at targets 0.02 rad away
+"""
+import argparse
+import dataclasses
+import pathlib
+import sys
+
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-import jax, jax.numpy as jnp, numpy as np
-from bench_follower import base_config, make_inputs, standing_data
-from wbcl_jax.follower.wbc import WholeBodyFollower
-from wbcl_jax.robot import load_model, robot_spec
-from mujoco import mjx
-m = load_model("flat"); spec = robot_spec(m); mx = mjx.put_model(m)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from bench_follower import base_config, batched_follower  # noqa: E402
+from wbcl_jax.follower.wbc import WholeBodyFollower  # noqa: E402
+from wbcl_jax.robot import load_model, robot_spec  # noqa: E402
+
+ap = argparse.ArgumentParser()
+ap.add_argument("--warm", action="store_true")
+ap.add_argument("--envs", type=int, default=48)
+ap.add_argument("--spread", type=float, default=0.3)
+a = ap.parse_args()
+m = load_model("flat")
+spec = robot_spec(m)
 cfg = base_config("training", str(pathlib.Path(__file__).resolve().parents[2] / "experiments" / "rough_air_stairs_high.json"))
-n = 48
-spread = float(sys.argv[1]) if len(sys.argv) > 1 else 0.3
-dx = standing_data(m, spec, n); out = {}
-for name, kw in (("capped", {}), ("converged", dict(max_iter=60, batch_stop=0.0))):
-    w = WholeBodyFollower(spec, dataclasses.replace(cfg, block_rank=True, **kw))
-    inp = make_inputs(spec, w, n, spread)
-    fs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), w.init_state())
-    tau, st = jax.jit(jax.vmap(lambda d, i, s: w(mx, d, i, s)))(dx, inp, fs)
-    out[name] = (np.asarray(tau), np.asarray(st.info.iterations), np.asarray(st.info.status))
-d = np.abs(out["capped"][0] - out["converged"][0])
-print("spread", spread, "max |dtau|", d.max(), "median", np.median(d), "p90 per env max", np.percentile(d.max(1), 90),
-      "envs with >1 N m", int((d.max(1) > 1).sum()), "of", n)
-for k, v in out.items():
-    print(k, "iterations mean", v[1].mean(), "status", np.bincount(v[2], minlength=3))
+conv = WholeBodyFollower(spec, dataclasses.replace(cfg, block_rank=True, max_iter=60, batch_stop=0.0))
+capd = WholeBodyFollower(spec, dataclasses.replace(cfg, block_rank=True))
+_, dx, inp, fs, fc = batched_follower(m, spec, conv, a.envs, a.spread)
+fk = batched_follower(m, spec, capd, a.envs, a.spread)[-1]  # same states, targets and initial states
+if a.warm:
+    _, fs = fc(dx, inp, fs)
+    rng = np.random.default_rng(5)
+    inp = inp.replace(target=inp.target + jnp.asarray(0.02 * rng.uniform(-1, 1, inp.target.shape), jnp.float32))
+out = {name: f(dx, inp, fs) for name, f in (("capped", fk), ("converged", fc))}
+d = np.abs(np.asarray(out["capped"][0]) - np.asarray(out["converged"][0]))
+print(f"{'warm' if a.warm else 'cold'}: max |dtau| {d.max():.2f}, median {np.median(d):.2f}, p90 of the per-env max "
+      f"{np.percentile(d.max(1), 90):.2f} N m; envs with a joint > 1 N m apart: {int((d.max(1) > 1).sum())} of {a.envs}")
+for name, (_, st) in out.items():
+    print(name, "iterations mean", np.asarray(st.info.iterations).mean(),
+          "status", np.bincount(np.asarray(st.info.status), minlength=3))
