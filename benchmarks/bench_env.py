@@ -58,7 +58,7 @@ def _efc_rows(d) -> int | None:
     return None if efc is None else int(efc.shape[0])
 
 
-def bare_variants(n_envs: int, steps: int) -> list[dict]:
+def bare_variants(n_envs: int, steps: int, ids=None) -> list[dict]:
     """Bare physics of model variants, to see what sets the physics cost: foot bodies fused into the
     shanks (as MuJoCo's URDF import does), elliptic instead of pyramidal friction cones, joint-limit
     constraints off, the matmul precision, and the MJCF's IMU sensors on (the env disables them)."""
@@ -77,7 +77,7 @@ def bare_variants(n_envs: int, steps: int) -> list[dict]:
         (True, "pyramidal", False, "highest", False, 1.0),
     ]
     rows = []
-    for fuse, cone, limits, precision, sensors, armature in variants:
+    for fuse, cone, limits, precision, sensors, armature in [variants[i] for i in (ids or range(len(variants)))]:
         spec = mujoco.MjSpec.from_file(str(robot.scene_path("flat")))
         if not sensors:  # as the env steps it (envs/hexapod.py, mjx_model)
             spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
@@ -118,10 +118,12 @@ def main():
     p.add_argument("--no-reset-variant", action="store_true", help="also time the env without auto-reset")
     p.add_argument("--variants", action="store_true", help="only bare physics of model/precision variants")
     p.add_argument("--variant-envs", type=int, default=4096, help="batch of the --variants rows")
+    p.add_argument("--variant-ids", default=None, help="comma-separated indices into the --variants list")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     if a.variants:
-        rows = bare_variants(a.variant_envs if not a.quick else 8, 100 if not a.quick else 5)
+        ids = None if a.variant_ids is None else [int(i) for i in a.variant_ids.split(",")]
+        rows = bare_variants(a.variant_envs if not a.quick else 8, 100 if not a.quick else 5, ids)
         print(markdown_table(rows, ["envs", "fused_feet", "cone", "joint_limits", "sensors", "armature_scale",
                                     "efc_rows", "nbody", "precision", "bare_physics_steps_per_s"]))
         write_json(a.out, {"machine": machine(), "rows": rows})
