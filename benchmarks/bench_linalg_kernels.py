@@ -37,6 +37,32 @@ def _pallas_trsm(L, B):
     return solve_lower(L, B, interpret=jax.default_backend() == "cpu")
 
 
+def _lanes():
+    import pallas_lanes  # a prototype: the batch across a program's lanes
+
+    return pallas_lanes, jax.default_backend() == "cpu"
+
+
+def _lanes_cholesky(S, lanes=32):
+    m, interp = _lanes()
+    return m.cholesky(S, interp, lanes)
+
+
+def _lanes_solve(L, B, trans=False):
+    m, interp = _lanes()
+    return m.solve_lower(L, B, trans, interp)
+
+
+def _lanes_cho_solve_vec(L, b):
+    m, interp = _lanes()
+    return m.cho_solve_vec(L, b, interp)
+
+
+def _rows_cho_solve_vec(L, b):
+    m, interp = _lanes()
+    return m.cho_solve_vec_rows(L, b, interp)
+
+
 def chain(step, k):
     return jax.jit(lambda x: jax.lax.fori_loop(0, k, lambda i, x: step(x), x))
 
@@ -47,6 +73,7 @@ def main():
     ap.add_argument("--n", default="18,36")
     ap.add_argument("--chain", type=int, default=50)
     ap.add_argument("--dtype", default="float32")
+    ap.add_argument("--ops", default=None, help="comma-separated subset of the ops, in this order")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     dt = jnp.dtype(a.dtype)
@@ -68,11 +95,22 @@ def main():
                     (jnp.linalg.cholesky(S), True), S[..., :1]),
                 "pallas_cholesky": lambda S: S + 1e-6 * _pallas_cholesky(S),
                 "pallas_trsm": lambda S: S + 1e-6 * _pallas_trsm(jnp.tril(S) + n * eye, S),
+                "trsv": lambda S: S + 1e-6 * solve_triangular(jnp.tril(S) + n * eye, S[..., :1], lower=True),
+                "2trsv": lambda S: S + 1e-6 * jax.scipy.linalg.cho_solve((jnp.tril(S) + n * eye, True), S[..., :1]),
+                "rows_2trsv": lambda S: S + 1e-6 * _rows_cho_solve_vec(jnp.tril(S) + n * eye, S[..., 0])[..., None],
+                "lanes_cholesky": lambda S: S + 1e-6 * _lanes_cholesky(S),
+                "lanes_cholesky64": lambda S: S + 1e-6 * _lanes_cholesky(S, 64),
+                "lanes_trsv": lambda S: S + 1e-6 * _lanes_solve(jnp.tril(S) + n * eye, S[..., :1]),
+                "lanes_cholesky+cho_solve_vec": lambda S: S + 1e-6 * _lanes_cho_solve_vec(
+                    _lanes_cholesky(S), S[..., 0])[..., None],
+                "lanes_trsm": lambda S: S + 1e-6 * _lanes_solve(jnp.tril(S) + n * eye, S),
                 "eigh": lambda S: S + 1e-6 * jnp.linalg.eigh(S)[1],
                 "argmin+gather": lambda S: S + 1e-6 * jnp.take_along_axis(
                     S, jnp.argmin(S[..., 0], -1)[:, None, None] * jnp.ones((1, 1, n), jnp.int32), 1),
             }
-            for name, op in ops.items():
+            names = list(ops) if a.ops is None else a.ops.split(",")
+            for name in names:
+                op = ops[name]
                 try:
                     t, c = timeit(chain(op, a.chain), S, repeats=5)
                 except Exception as e:  # noqa: BLE001 - a kernel that does not lower: record and go on
