@@ -101,9 +101,6 @@ class FollowerConfig:
     # max_iter 12: 42.9 batch-max iterations a solve over the levels, 30.4 with 0.05; docs/hqp.md).
     # 0: every env runs to convergence or max_iter. Single solves (deployment) ignore it.
     batch_stop: float = 0.0
-    # Under vmap, the active-set steps' Cholesky solves as one Pallas kernel instead of two cuBLAS
-    # triangular solves each (hqp/tri_kernels.py; docs/hqp.md). Single solves ignore it.
-    tri_kernel: bool = False
     # At most this many active-set iterations a solve, over all levels in priority order (each
     # still at most max_iter): bounds a real-time tick's cost. The levels reached with the budget
     # spent are skipped (status 1); the levels above, the hard limits first, are solved as without
@@ -192,8 +189,6 @@ def _validate(c: FollowerConfig, spec: RobotSpec | None):
         _err("iter_budget", f"must be an integer >= 1 or null, got {c.iter_budget!r}")
     if not isinstance(c.fast_iters, int) or isinstance(c.fast_iters, bool) or c.fast_iters < 0:
         _err("fast_iters", f"must be an integer >= 0, got {c.fast_iters!r}")
-    if not isinstance(c.tri_kernel, bool):
-        _err("tri_kernel", f"must be true or false, got {c.tri_kernel!r}")
     if c.block_rank is not None and not isinstance(c.block_rank, bool):
         _err("block_rank", f"must be true, false or absent (auto), got {c.block_rank!r}")
     if not (isinstance(c.batch_stop, (int, float)) and not isinstance(c.batch_stop, bool)

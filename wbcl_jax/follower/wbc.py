@@ -160,7 +160,7 @@ class WholeBodyFollower:
             warm = jax.tree_util.tree_map(jnp.zeros_like, warm)
         res = hqp.solve(levels, warm_start=warm, max_iter=c.max_iter, fast_path=c.fast_path,
                         compact=c.compact, fast_iters=c.fast_iters, block_rank=c.block_rank,
-                        batch_stop=c.batch_stop, iter_budget=c.iter_budget, tri_kernel=c.tri_kernel)
+                        batch_stop=c.batch_stop, iter_budget=c.iter_budget)
         x = red.x0 + red.N @ res.x if red is not None else res.x
         tau_qp = x[T.TAU]
         ok = (res.status != hqp.STATUS_NUMERICAL) & jnp.all(jnp.isfinite(x))

@@ -51,8 +51,6 @@ class LevelParams(NamedTuple):
     # their current iterate (feasible for the hard rows, status 1, as at the iteration cap).
     batch_axis: str | None = None
     batch_stop: float = 0.0
-    # Batched builds only: the Newton step's Cholesky solves as one Pallas kernel (tri_kernels.py).
-    tri_kernel: bool = False
 
 
 def _objective(A, b, D, f, x):
@@ -181,7 +179,7 @@ def solve_level(x, N, G, h, hmask, slots, A, b, D, f, params: LevelParams, warm=
         zx = Z @ x - zt if zx is None else zx
         g = M.T @ (zx[: me + mi] * wts)
         dh = -zx[me + mi:][jnp.maximum(slots, 0)]
-        return (g, H) + eqp_solve(fac, H, g, occ, dh, eps, tri_kernel=params.tri_kernel)
+        return (g, H) + eqp_solve(fac, H, g, occ, dh, eps)
 
     def cached_factor(cache, slots, soft):
         # (unbatched only) the cached factor if its key is this (slots, soft), else a new one;

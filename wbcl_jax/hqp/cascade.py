@@ -132,7 +132,7 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
           tol: Optional[float] = None, reg: Optional[float] = None, rank_tol: Optional[float] = None,
           min_norm: bool = True, fast_path: bool = False, compact=0.25,
           fast_iters: int = 0, block_rank: Optional[bool] = None, batch_stop: float = 0.0,
-          iter_budget: Optional[int] = None, tri_kernel: bool = False) -> HQPResult:
+          iter_budget: Optional[int] = None) -> HQPResult:
     """Solve the hierarchy ``tasks`` (highest priority first). Pure; shapes fixed at trace time;
     works under ``jit``/``vmap``; the dtype follows the inputs.
 
@@ -161,8 +161,7 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     order; each level still at most ``max_iter``): a bound on a real-time tick. A level reached
     with the budget spent is skipped (x unchanged, status 1); a level that spends it mid-way keeps
     its current iterate (status 1); the levels above are solved as without the budget, so the hard
-    rows still hold. None: no budget. ``tri_kernel``: under ``vmap``, the active-set steps' Cholesky
-    solves as one Pallas kernel (``tri_kernels.py``; a GPU option, docs/hqp.md); unbatched solves ignore it.
+    rows still hold. None: no budget.
     """
     tasks = list(tasks)
     if not tasks:
@@ -203,7 +202,6 @@ def solve(tasks: Sequence[Task], warm_start=None, *, max_iter: Optional[int] = N
     if not 0.0 <= batch_stop < 1.0:
         raise ValueError(f"batch_stop must be in [0, 1), got {batch_stop}")
     params_b = params._replace(batch_axis=BATCH_AXIS, batch_stop=batch_stop) if batch_stop > 0 else params
-    params_b = params_b._replace(tri_kernel=bool(tri_kernel))
     if iter_budget is not None and (isinstance(iter_budget, bool) or int(iter_budget) != iter_budget
                                     or iter_budget < 1):
         raise ValueError(f"iter_budget must be an integer >= 1 or None, got {iter_budget!r}")

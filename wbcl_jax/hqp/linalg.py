@@ -107,24 +107,18 @@ def eqp_factor(H, N, C, occ) -> EQPFactor:
     return EQPFactor(P, GCt, Lk, jnp.min(jnp.diag(Lg)))
 
 
-def eqp_solve(F: EQPFactor, H, g, occ, dh, eps=0.0, sweeps=2, tri_kernel=False):
-    """``eqp_step`` on a factor from ``eqp_factor`` (same H, N and working rows). ``tri_kernel``:
-    the factor's solves through ``tri_kernels.cho_solve_vec`` (one Pallas kernel under ``vmap``)."""
+def eqp_solve(F: EQPFactor, H, g, occ, dh, eps=0.0, sweeps=2):
+    """``eqp_step`` on a factor from ``eqp_factor`` (same H, N and working rows)."""
     P, GCt, Lk = F.P, F.GCt, F.Lk
-    if tri_kernel:
-        from .tri_kernels import cho_solve_vec
-    else:
-        def cho_solve_vec(L, v):
-            return cho_solve(L, v[:, None])[:, 0]
     ph = GCt.T @ (dh * occ)                      # min-norm step onto the slot targets
     rhs = -(P @ (g + H @ ph))
-    py = cho_solve_vec(Lk, rhs)
+    py = cho_solve(Lk, rhs[:, None])[:, 0]
     # Iterative refinement towards the unregularised step (H - eps I), reusing the factor: each
     # sweep shrinks the proximal bias by eps / (sigma^2 + eps) along every direction.
     def sweep(_, py):
         # rhs - (P (H - eps I) py + (I - P) py), with one product by P
         res = rhs - (P @ ((H @ py) - (eps + 1.0) * py) + py)
-        return py + cho_solve_vec(Lk, res)
+        return py + cho_solve(Lk, res[:, None])[:, 0]
     py = jax.lax.fori_loop(0, sweeps, sweep, py)
     py = P @ py                                  # drop rounding outside range(P)
     p = ph + py
