@@ -6,6 +6,8 @@ lands from the HQP's answer".
     python benchmarks/wip/cap_accuracy.py          # both from a cold start
     python benchmarks/wip/cap_accuracy.py --warm   # both from the converged solve's working sets of the
                                                    # same states at targets 0.02 rad away
+    python benchmarks/wip/cap_accuracy.py --perturb 1e-6   # also: each against itself at targets moved
+                                                           # by U(-1e-6, 1e-6) rad (rounding-sized inputs)
 """
 import argparse
 import dataclasses
@@ -25,6 +27,7 @@ ap = argparse.ArgumentParser()
 ap.add_argument("--warm", action="store_true")
 ap.add_argument("--envs", type=int, default=48)
 ap.add_argument("--spread", type=float, default=0.3)
+ap.add_argument("--perturb", type=float, default=0.0)
 a = ap.parse_args()
 m = load_model("flat")
 spec = robot_spec(m)
@@ -44,3 +47,22 @@ print(f"{'warm' if a.warm else 'cold'}: max |dtau| {d.max():.2f}, median {np.med
 for name, (_, st) in out.items():
     print(name, "iterations mean", np.asarray(st.info.iterations).mean(),
           "status", np.bincount(np.asarray(st.info.status), minlength=3))
+if a.perturb:
+    moved = inp.replace(target=inp.target + jnp.asarray(
+        a.perturb * np.random.default_rng(7).uniform(-1, 1, inp.target.shape), jnp.float32))
+    for name, f in (("capped", fk), ("converged", fc)):
+        dp = np.abs(np.asarray(f(dx, moved, fs)[0]) - np.asarray(out[name][0]))
+        print(f"{name} against itself at targets +-{a.perturb:g} rad: max |dtau| {dp.max():.3g}, median {np.median(dp):.3g} "
+              f"N m; envs with a joint > 0.1 N m apart: {int((dp.max(1) > 0.1).sum())} of {a.envs}")
+        if name == "converged":
+            # Where the jumps come from: the first level whose final active or violated rows changed.
+            w0, w1 = out[name][1].warm, f(dx, moved, fs)[1].warm
+            first = np.full(a.envs, -1)
+            for k in range(len(w0.active) - 1, -1, -1):
+                ch = np.any(np.asarray(w0.active[k]) != np.asarray(w1.active[k]), -1) | np.any(
+                    np.asarray(w0.violated[k]) != np.asarray(w1.violated[k]), -1)
+                first = np.where(ch, k, first)
+            jump = dp.max(1) > 0.1
+            for lab, sel in (("jumped", jump), ("did not", ~jump)):
+                print(f"  {lab} ({int(sel.sum())}): first level with changed active/violated rows "
+                      f"{dict(zip(*np.unique(first[sel], return_counts=True)))} (-1: none)")
