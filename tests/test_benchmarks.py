@@ -56,3 +56,14 @@ def test_busy_time_counts_overlaps_once():
     import trace_summary
 
     assert trace_summary.busy_us([(0, 10), (2, 3), (8, 4), (20, 1)]) == 13.0
+
+
+def test_pallas_lanes_prototypes_match_jax():
+    """The batch-in-lanes kernels whose GPU timings docs/benchmarks.md cites compute what jax's own do
+    (Pallas' interpreter on the CPU; a batch that is not a multiple of the lane count checks the padding)."""
+    sys.path.insert(0, str(REPO / "benchmarks" / "wip"))
+    import pallas_lanes
+
+    err = pallas_lanes.check(B=33, n=5, m=2)
+    assert set(err) == {"cholesky", "trsm", "trsm_t", "cho_solve_vec", "cho_solve_vec_rows"}
+    assert max(err.values()) < 1e-5, err

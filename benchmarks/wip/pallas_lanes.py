@@ -7,6 +7,9 @@ Why: cuSolver's batched ``potrf`` and cuBLAS's batched ``trsm`` cost ~170 us net
 first Pallas prototype (``pallas_chol.py``, one program a matrix, masked 64 x 64 tiles) was slower still.
 Here no lane talks to another: no reductions across threads, no padding of the matrix size, the matrices read
 in their (batch, n, n) layout. ``interpret=True`` runs them on the CPU.
+
+Measured (docs/benchmarks.md, session 41): the unrolled kernels do not finish compiling at n = 36 within minutes;
+``cho_solve_vec_rows`` (rows as tiles, loops not unrolled) compiles, but is slower than cuBLAS on an H200.
 """
 import functools
 
