@@ -123,15 +123,21 @@ def _cho_solve_vec_kernel(l_ref, b_ref, o_ref, *, n):
 def cho_solve_vec(L, b, interpret=False, lanes=LANES):
     """(L L^T)^{-1} b for (batch, n, n) lower L and (batch, n) b."""
     Bn, n, _ = L.shape
+    x = _vector_call(functools.partial(_cho_solve_vec_kernel, n=n), L, b, lanes, interpret)
+    return x[:Bn]
+
+
+def _vector_call(kernel, L, b, lanes, interpret):
+    """``kernel`` over (batch, n, w) factors and (batch, w) vectors, the batch padded to ``lanes`` (identity factors)."""
     Lp = _pad_batch(L, lanes, identity=True)
     bp = _pad_batch(b[..., None], lanes, identity=False)[..., 0]
-    x = pl.pallas_call(functools.partial(_cho_solve_vec_kernel, n=n), grid=(Lp.shape[0] // lanes,),
-                       in_specs=[pl.BlockSpec((lanes, n, n), lambda i: (i, 0, 0)),
-                                 pl.BlockSpec((lanes, n), lambda i: (i, 0))],
-                       out_specs=pl.BlockSpec((lanes, n), lambda i: (i, 0)),
-                       out_shape=jax.ShapeDtypeStruct(bp.shape, L.dtype), interpret=interpret,
-                       compiler_params=_params(lanes, interpret))(Lp, bp)
-    return x[:Bn]
+    w = bp.shape[1]
+    return pl.pallas_call(kernel, grid=(Lp.shape[0] // lanes,),
+                          in_specs=[pl.BlockSpec((lanes,) + Lp.shape[1:], lambda i: (i, 0, 0)),
+                                    pl.BlockSpec((lanes, w), lambda i: (i, 0))],
+                          out_specs=pl.BlockSpec((lanes, w), lambda i: (i, 0)),
+                          out_shape=jax.ShapeDtypeStruct(bp.shape, L.dtype), interpret=interpret,
+                          compiler_params=_params(lanes, interpret))(Lp, bp)
 
 
 def _cho_solve_rows_kernel(l_ref, b_ref, o_ref, *, n):
@@ -163,15 +169,8 @@ def cho_solve_vec_rows(L, b, interpret=False, lanes=LANES):
     """``cho_solve_vec`` with the rows as tiles (L padded to a power-of-two row length)."""
     Bn, n, _ = L.shape
     NP = max(16, 1 << (n - 1).bit_length())
-    Lp = _pad_batch(jnp.pad(L, ((0, 0), (0, 0), (0, NP - n))), lanes, identity=False)
-    Lp = Lp.at[Bn:, jnp.arange(n), jnp.arange(n)].set(1.0) if Lp.shape[0] > Bn else Lp  # padded: identity
-    bp = _pad_batch(jnp.pad(b, ((0, 0), (0, NP - n)))[..., None], lanes, identity=False)[..., 0]
-    x = pl.pallas_call(functools.partial(_cho_solve_rows_kernel, n=n), grid=(Lp.shape[0] // lanes,),
-                       in_specs=[pl.BlockSpec((lanes, n, NP), lambda i: (i, 0, 0)),
-                                 pl.BlockSpec((lanes, NP), lambda i: (i, 0))],
-                       out_specs=pl.BlockSpec((lanes, NP), lambda i: (i, 0)),
-                       out_shape=jax.ShapeDtypeStruct(bp.shape, L.dtype), interpret=interpret,
-                       compiler_params=_params(lanes, interpret))(Lp, bp)
+    x = _vector_call(functools.partial(_cho_solve_rows_kernel, n=n), jnp.pad(L, ((0, 0), (0, 0), (0, NP - n))),
+                     jnp.pad(b, ((0, 0), (0, NP - n))), lanes, interpret)
     return x[:Bn, :n]
 
 
@@ -184,13 +183,13 @@ def check(B=40, n=12, m=5, interpret=True):
     S = M @ jnp.swapaxes(M, -1, -2) + jnp.eye(n)
     R = jax.random.normal(k2, (B, n, m))
     L = jnp.linalg.cholesky(S)
+    ref_vec = cho_solve((L, True), R[..., :1])[..., 0]
     return dict(
         cholesky=float(jnp.max(jnp.abs(cholesky(S, interpret) - L))),
         trsm=float(jnp.max(jnp.abs(solve_lower(L, R, False, interpret) - solve_triangular(L, R, lower=True)))),
         trsm_t=float(jnp.max(jnp.abs(solve_lower(L, R, True, interpret) - solve_triangular(L, R, lower=True, trans=1)))),
-        cho_solve_vec=float(jnp.max(jnp.abs(cho_solve_vec(L, R[..., 0], interpret) - cho_solve((L, True), R[..., 0])))),
-        cho_solve_vec_rows=float(jnp.max(jnp.abs(cho_solve_vec_rows(L, R[..., 0], interpret)
-                                             - cho_solve((L, True), R[..., 0])))),
+        cho_solve_vec=float(jnp.max(jnp.abs(cho_solve_vec(L, R[..., 0], interpret) - ref_vec))),
+        cho_solve_vec_rows=float(jnp.max(jnp.abs(cho_solve_vec_rows(L, R[..., 0], interpret) - ref_vec))),
     )
 
 
