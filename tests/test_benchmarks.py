@@ -67,3 +67,24 @@ def test_pallas_lanes_prototypes_match_jax():
     err = pallas_lanes.check(B=33, n=5, m=2)
     assert set(err) == {"cholesky", "trsm", "trsm_t", "cho_solve_vec", "cho_solve_vec_rows"}
     assert max(err.values()) < 1e-5, err
+
+
+def test_torque_chatter_counts_back_and_forth_jumps():
+    import numpy as np
+    import torque_chatter
+
+    n = 40
+    t = np.arange(n) * 0.002
+    policy = np.arange(n) % 10 == 0
+    tau = np.zeros((n, 18))
+    tau[:, 1] = np.linspace(0, 1, n)                  # smooth: no jumps
+    tau[n // 2:, 0] = np.where(np.arange(n - n // 2) % 2, 10.0, -10.0)   # +-10 N m every tick, second half
+    log = dict(t=t, tau=tau, info_policy_tick=policy, info_contact_used=np.ones((n, 6)))
+    r = torque_chatter.chatter(log, jump=5.0, cap=20.0)
+    b = r["between_policy_ticks"]
+    assert b["n"] == int((~policy[1:] & (t[1:] >= t[-1] / 2)).sum())
+    assert b["max"] == 20.0 and b["jump_share"] == 1.0 and b["jumps_at_cap"] == 0.0
+    assert r["reversing"] == 1.0 and r["jump_pairs"] > 0
+    smooth = dict(log, tau=np.tile(tau[:, 1:2], (1, 18)))
+    s = torque_chatter.chatter(smooth, jump=5.0, cap=20.0)
+    assert s["between_policy_ticks"]["jump_share"] == 0.0 and s["jump_pairs"] == 0
