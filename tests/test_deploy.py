@@ -556,6 +556,9 @@ def test_example_configs_load(spec):
         assert f.kp == kp and f.torque_cap == 20.0 and abs(f.kd - 60.0 * (kp / 1000.0) ** 0.5) < 0.1
     mu = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / "stiff_tracking_mu04.toml", spec=spec).follower_config
     assert (mu.kp, mu.kd, mu.torque_cap, mu.fixed_friction, mu.stack) == (2000.0, 90.0, 20.0, 0.4, fc.stack)
+    rt = dcfg.load_deploy_config(REPO / "experiments" / "deploy" / "stiff_tracking_mu04_rate4.toml", spec=spec)
+    assert dataclasses.replace(rt.follower_config, torque_rate=None) == mu and rt.follower_config.torque_rate == 4.0
+    assert mu.torque_rate is None
 
 
 @pytest.mark.parametrize("d, field", [

@@ -461,3 +461,27 @@ def test_randomised_spawns_stand_with_the_50hz_follower():
     # Within 2 cm of the nominal height, or a few cm lower where the feet spread on low friction
     # (the training stack has no friction-cone task, T6; seed 0 env 0: mu 0.34, 0.144 m).
     assert np.all(z > 0.13) and np.median(np.abs(z - 0.175)) < 0.01, z
+
+
+def test_torque_rate_bounds_the_change_between_solves(robot):
+    """``torque_rate``: the second solve's torques stay within the rate of the first's (T3's band), where
+    the same solves without it move further; the first solve of a state has the plain limits."""
+    m, spec = robot
+    rate = 2.0
+    with pytest.raises(ValueError, match="torque_rate"):
+        config_from_dict({"torque_rate": -1.0})
+    wbc, fn = solver(spec, dataclasses.replace(TRAIN_CAP, torque_rate=rate))
+    _, fn_free = solver(spec, TRAIN_CAP)
+    terms, inp = random_batch(m, spec, 5)
+    # Same states and stances, new targets: the first solve's answer stays feasible for the hard level.
+    inp2 = inp.replace(target=random_batch(m, spec, 6)[1].target)
+    tau1, st1, _ = fn(terms, inp, init_states(wbc))
+    tau1_free, st1_free, _ = fn_free(terms, inp, init_states(wbc))
+    np.testing.assert_allclose(np.asarray(tau1), np.asarray(tau1_free), atol=1e-4)   # no band before a solve
+    tau2, st2, _ = fn(terms, inp2, st1)
+    tau2_free, _, _ = fn_free(terms, inp2, st1_free)
+    step, step_free = np.abs(np.asarray(tau2) - np.asarray(tau1)), np.abs(np.asarray(tau2_free) - np.asarray(tau1))
+    assert step_free.max() > 3 * rate                      # the targets' change would move the torques further
+    assert step.max() <= rate * 1.02 + 1e-3, step.max()    # the band holds (up to the QP's tolerance)
+    assert int(np.asarray(st2.info.fallbacks).sum()) == 0
+    np.testing.assert_allclose(np.asarray(st2.tau), np.asarray(tau2))

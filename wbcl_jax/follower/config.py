@@ -57,6 +57,10 @@ class FollowerConfig:
     kp: float = 400.0  # default acceleration gains of T4: qdd* = kp (a - q) - kd qd [1/s^2]
     kd: float = 40.0  # [1/s]
     torque_cap: float | None = None  # [N m] lower software cap (e.g. 26.8); None: motor limit 33.5
+    # [N m] the most a joint's torque may change from one solve to the next: T3's band becomes
+    # [tau_prev - rate, tau_prev + rate] within the cap (hard rows, same level). Bounds the chatter of
+    # a strict hierarchy whose active sets switch (docs/deploy.md, "Torque chatter"). None: off.
+    torque_rate: float | None = None
     velocity_limit: float | None = None  # [rad/s] None: the robot's (21)
     use_velocity_limit: bool = True  # T2 also keeps |qd + qdd control_dt| <= velocity limit
     # Reduced per-joint range of motion (deployment override): ((joint_name, lo, hi), ...)
@@ -174,7 +178,7 @@ def _validate(c: FollowerConfig, spec: RobotSpec | None):
             _err(f, f"must be a number >= 0, got {v!r}")
     if not isinstance(c.horizon_periods, int) or c.horizon_periods < 1:
         _err("horizon_periods", f"must be an integer >= 1, got {c.horizon_periods!r}")
-    for f in ("torque_cap", "velocity_limit", "sinkage_max", "fz_cap"):
+    for f in ("torque_cap", "torque_rate", "velocity_limit", "sinkage_max", "fz_cap"):
         v = getattr(c, f)
         if v is not None and not (math.isfinite(v) and v > 0):
             _err(f, f"must be positive, got {v!r}")

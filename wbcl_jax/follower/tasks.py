@@ -92,12 +92,14 @@ def t2_kinematic_limits(t: DynamicsTerms, lim: Limits) -> Task:
     return Task(A, b, jnp.concatenate([S, -S]), jnp.concatenate([up, -lo]))
 
 
-def t3_torque_limits(t: DynamicsTerms, lim: Limits) -> Task:
+def t3_torque_limits(t: DynamicsTerms, lim: Limits, band=None) -> Task:
+    """-tau_max <= tau <= tau_max, or within ``band`` = (lo, hi) (per joint, inside the limits) when given."""
     dt = t.M.dtype
     S = _sel(NJ, TAU, dt)
     tm_ = jnp.asarray(lim.tau_max, dt)
+    lo, hi = (-tm_, tm_) if band is None else (jnp.asarray(band[0], dt), jnp.asarray(band[1], dt))
     A, b = _empty(dt)
-    return Task(A, b, jnp.concatenate([S, -S]), jnp.concatenate([tm_, tm_]))
+    return Task(A, b, jnp.concatenate([S, -S]), jnp.concatenate([hi, -lo]))
 
 
 def t4_tracking(t: DynamicsTerms, target, kp, kd) -> Task:
@@ -135,8 +137,8 @@ def t7_body_stabilisation(t: DynamicsTerms) -> Task:
 
 
 def build_tasks(names, t: DynamicsTerms, lim: Limits, target, kp, kd, stance, mu,
-                swing_rows: bool = True) -> dict:
-    """The named tasks, each an x-space ``Task``."""
+                swing_rows: bool = True, tau_band=None) -> dict:
+    """The named tasks, each an x-space ``Task``; ``tau_band``: T3's (lo, hi) instead of the limits."""
     out = {}
     for n in names:
         if n == "T1":
@@ -144,7 +146,7 @@ def build_tasks(names, t: DynamicsTerms, lim: Limits, target, kp, kd, stance, mu
         elif n == "T2":
             out[n] = t2_kinematic_limits(t, lim)
         elif n == "T3":
-            out[n] = t3_torque_limits(t, lim)
+            out[n] = t3_torque_limits(t, lim, tau_band)
         elif n == "T4":
             out[n] = t4_tracking(t, target, kp, kd)
         elif n == "T5":

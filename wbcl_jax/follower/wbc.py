@@ -54,6 +54,7 @@ class WBCState:
     warm: hqp.HQPWarmStart  # previous active sets, per level (warm start)
     info: WBCInfo
     ref: jax.Array  # (3, 18) the last solve's joint q, qd and qdd: the reference held between solves
+    tau: jax.Array  # (18,) the last solve's returned torque (config.torque_rate's reference)
 
 
 @struct.dataclass
@@ -106,7 +107,7 @@ class WholeBodyFollower:
         z = jnp.zeros((), jnp.int32)
         return WBCState(hqp.empty_warm_start(nin),
                         WBCInfo(status=z, iterations=z, fallback=jnp.zeros((), bool), fallbacks=z, solves=z),
-                        jnp.zeros((3, T.NJ), jnp.float32))
+                        jnp.zeros((3, T.NJ), jnp.float32), jnp.zeros(T.NJ, jnp.float32))
 
     def __call__(self, model: mjx.Model, data: mjx.Data, inp: FollowerInput, state: WBCState):
         terms = terms_mjx(model, data, self.spec)
@@ -132,14 +133,27 @@ class WholeBodyFollower:
             return jnp.asarray(self.soil.mu, jnp.float32)
         return jnp.asarray(inp.friction)
 
-    def build_levels(self, terms: DynamicsTerms, inp: FollowerInput):
-        """The HQP levels (in u if T1 is eliminated, else in x) and the reduction (or None)."""
+    def torque_band(self, state: WBCState, dtype):
+        """T3's (lo, hi) under ``config.torque_rate``: the last torque +- the rate, inside the limits
+        (the limits alone before the first solve); None when the rate is off."""
+        rate = self.config.torque_rate
+        if rate is None:
+            return None
+        lim = jnp.asarray(self.limits.tau_max, dtype)
+        prev = jnp.clip(state.tau.astype(dtype), -lim, lim)
+        first = state.info.solves == 0
+        return (jnp.where(first, -lim, jnp.maximum(-lim, prev - rate)),
+                jnp.where(first, lim, jnp.minimum(lim, prev + rate)))
+
+    def build_levels(self, terms: DynamicsTerms, inp: FollowerInput, tau_band=None):
+        """The HQP levels (in u if T1 is eliminated, else in x) and the reduction (or None).
+        ``tau_band``: T3's bounds from ``torque_band`` (None: the torque limits)."""
         c = self.config
         stance = jnp.asarray(inp.contact) > c.contact_threshold
         mu = self.friction(inp)
         names = {n for lvl in self.qp_levels for n in lvl} | ({"T1"} if not self.eliminated else set())
         tk = T.build_tasks(names, terms, self.limits, inp.target, inp.kp, inp.kd, stance, mu,
-                           swing_rows=not self.eliminated)
+                           swing_rows=not self.eliminated, tau_band=tau_band)
         red = None
         if self.eliminated:
             red = T.eliminate_dynamics(terms, stance, c.force_scale)
@@ -152,7 +166,7 @@ class WholeBodyFollower:
     def solve_terms(self, terms: DynamicsTerms, inp: FollowerInput, state: WBCState):
         """``(tau, new_state, WBCSolution)`` from dynamics terms (MJX or the C engine's)."""
         c = self.config
-        levels, red, stance, mu = self.build_levels(terms, inp)
+        levels, red, stance, mu = self.build_levels(terms, inp, self.torque_band(state, terms.M.dtype))
         warm = state.warm if len(state.warm.active) == len(levels) else None
         if warm is not None and not c.warm_start:
             # Same pytree, all false: the solver starts each level from the unconstrained step
@@ -177,7 +191,8 @@ class WholeBodyFollower:
                        solves=state.info.solves + 1)
         qdd = jnp.where(ok, jnp.nan_to_num(x[T.QDD_J]), 0.0)
         ref = jnp.stack([terms.q, terms.qd, qdd]).astype(state.ref.dtype)
-        return tau, WBCState(new_warm, info, ref), WBCSolution(x=x, tau=tau, stance=stance, mu=mu, result=res)
+        return (tau, WBCState(new_warm, info, ref, tau.astype(state.tau.dtype)),
+                WBCSolution(x=x, tau=tau, stance=stance, mu=mu, result=res))
 
     def solve_numpy(self, terms: DynamicsTerms, inp: FollowerInput, state: WBCState, dtype=jnp.float64):
         """Deployment path: terms from ``dynamics.terms_mujoco`` (numpy). Jit it once:
