@@ -13,6 +13,7 @@ baseline: what a step costs when it is a single fused kernel.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 
@@ -25,42 +26,15 @@ from common import machine, timeit, write_json
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "wip"))  # Pallas prototypes
 
 
-def _pallas_cholesky(S):
-    from pallas_chol import cholesky  # a prototype: one Triton program per matrix
-
-    return cholesky(S, interpret=jax.default_backend() == "cpu")
-
-
-def _pallas_trsm(L, B):
-    from pallas_chol import solve_lower
-
-    return solve_lower(L, B, interpret=jax.default_backend() == "cpu")
+def _wip(name):
+    """A Pallas prototype of wip/ (pallas_chol: one Triton program a matrix; pallas_lanes: the batch across a
+    program's lanes), imported only when one of its ops is timed."""
+    return importlib.import_module(name)
 
 
-def _lanes():
-    import pallas_lanes  # a prototype: the batch across a program's lanes
-
-    return pallas_lanes, jax.default_backend() == "cpu"
-
-
-def _lanes_cholesky(S, lanes=32):
-    m, interp = _lanes()
-    return m.cholesky(S, interp, lanes)
-
-
-def _lanes_solve(L, B, trans=False):
-    m, interp = _lanes()
-    return m.solve_lower(L, B, trans, interp)
-
-
-def _lanes_cho_solve_vec(L, b):
-    m, interp = _lanes()
-    return m.cho_solve_vec(L, b, interp)
-
-
-def _rows_cho_solve_vec(L, b):
-    m, interp = _lanes()
-    return m.cho_solve_vec_rows(L, b, interp)
+# Unrolled straight-line kernels: at n = 36 Triton did not finish compiling them in minutes (docs/benchmarks.md),
+# so they run only when --ops names them.
+UNROLLED = ("lanes_cholesky", "lanes_cholesky64", "lanes_trsv", "lanes_cholesky+cho_solve_vec", "lanes_trsm")
 
 
 def chain(step, k):
@@ -73,10 +47,13 @@ def main():
     ap.add_argument("--n", default="18,36")
     ap.add_argument("--chain", type=int, default=50)
     ap.add_argument("--dtype", default="float32")
-    ap.add_argument("--ops", default=None, help="comma-separated subset of the ops, in this order")
+    ap.add_argument("--ops", default=None,
+                    help="comma-separated subset of the ops, in this order (default: all but the unrolled Pallas ones)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     dt = jnp.dtype(a.dtype)
+    interp = jax.default_backend() == "cpu"  # Pallas kernels run in its interpreter on the CPU
+    chol, lanes = (lambda: _wip("pallas_chol")), (lambda: _wip("pallas_lanes"))
     res = dict(machine(), chain=a.chain, dtype=a.dtype, rows=[])
     for B in [int(v) for v in a.batch.split(",")]:
         for n in [int(v) for v in a.n.split(",")]:
@@ -93,22 +70,23 @@ def main():
                 "trsm": lambda S: S + 1e-6 * solve_triangular(jnp.tril(S) + n * eye, S, lower=True),
                 "cholesky+2trsv": lambda S: S + 1e-6 * jax.scipy.linalg.cho_solve(
                     (jnp.linalg.cholesky(S), True), S[..., :1]),
-                "pallas_cholesky": lambda S: S + 1e-6 * _pallas_cholesky(S),
-                "pallas_trsm": lambda S: S + 1e-6 * _pallas_trsm(jnp.tril(S) + n * eye, S),
+                "pallas_cholesky": lambda S: S + 1e-6 * chol().cholesky(S, interp),
+                "pallas_trsm": lambda S: S + 1e-6 * chol().solve_lower(jnp.tril(S) + n * eye, S, interp),
                 "trsv": lambda S: S + 1e-6 * solve_triangular(jnp.tril(S) + n * eye, S[..., :1], lower=True),
                 "2trsv": lambda S: S + 1e-6 * jax.scipy.linalg.cho_solve((jnp.tril(S) + n * eye, True), S[..., :1]),
-                "rows_2trsv": lambda S: S + 1e-6 * _rows_cho_solve_vec(jnp.tril(S) + n * eye, S[..., 0])[..., None],
-                "lanes_cholesky": lambda S: S + 1e-6 * _lanes_cholesky(S),
-                "lanes_cholesky64": lambda S: S + 1e-6 * _lanes_cholesky(S, 64),
-                "lanes_trsv": lambda S: S + 1e-6 * _lanes_solve(jnp.tril(S) + n * eye, S[..., :1]),
-                "lanes_cholesky+cho_solve_vec": lambda S: S + 1e-6 * _lanes_cho_solve_vec(
-                    _lanes_cholesky(S), S[..., 0])[..., None],
-                "lanes_trsm": lambda S: S + 1e-6 * _lanes_solve(jnp.tril(S) + n * eye, S),
+                "rows_2trsv": lambda S: S + 1e-6 * lanes().cho_solve_vec_rows(
+                    jnp.tril(S) + n * eye, S[..., 0], interp)[..., None],
+                "lanes_cholesky": lambda S: S + 1e-6 * lanes().cholesky(S, interp),
+                "lanes_cholesky64": lambda S: S + 1e-6 * lanes().cholesky(S, interp, 64),
+                "lanes_trsv": lambda S: S + 1e-6 * lanes().solve_lower(jnp.tril(S) + n * eye, S[..., :1], False, interp),
+                "lanes_cholesky+cho_solve_vec": lambda S: S + 1e-6 * lanes().cho_solve_vec(
+                    lanes().cholesky(S, interp), S[..., 0], interp)[..., None],
+                "lanes_trsm": lambda S: S + 1e-6 * lanes().solve_lower(jnp.tril(S) + n * eye, S, False, interp),
                 "eigh": lambda S: S + 1e-6 * jnp.linalg.eigh(S)[1],
                 "argmin+gather": lambda S: S + 1e-6 * jnp.take_along_axis(
                     S, jnp.argmin(S[..., 0], -1)[:, None, None] * jnp.ones((1, 1, n), jnp.int32), 1),
             }
-            names = list(ops) if a.ops is None else a.ops.split(",")
+            names = [o for o in ops if o not in UNROLLED] if a.ops is None else a.ops.split(",")
             for name in names:
                 op = ops[name]
                 try:

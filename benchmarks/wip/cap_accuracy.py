@@ -51,12 +51,13 @@ if a.perturb:
     moved = inp.replace(target=inp.target + jnp.asarray(
         a.perturb * np.random.default_rng(7).uniform(-1, 1, inp.target.shape), jnp.float32))
     for name, f in (("capped", fk), ("converged", fc)):
-        dp = np.abs(np.asarray(f(dx, moved, fs)[0]) - np.asarray(out[name][0]))
+        tau_m, st_m = f(dx, moved, fs)
+        dp = np.abs(np.asarray(tau_m) - np.asarray(out[name][0]))
         print(f"{name} against itself at targets +-{a.perturb:g} rad: max |dtau| {dp.max():.3g}, median {np.median(dp):.3g} "
               f"N m; envs with a joint > 0.1 N m apart: {int((dp.max(1) > 0.1).sum())} of {a.envs}")
         if name == "converged":
             # Where the jumps come from: the first level whose final active or violated rows changed.
-            w0, w1 = out[name][1].warm, f(dx, moved, fs)[1].warm
+            w0, w1 = out[name][1].warm, st_m.warm
             first = np.full(a.envs, -1)
             for k in range(len(w0.active) - 1, -1, -1):
                 ch = np.any(np.asarray(w0.active[k]) != np.asarray(w1.active[k]), -1) | np.any(
